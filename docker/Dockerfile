@@ -1,0 +1,17 @@
+# The console and pipeline in one image (CPU). Build from the repository root:
+#   docker build -f docker/Dockerfile -t hrt1 .
+FROM python:3.11-slim
+WORKDIR /opt/hrt1
+RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+# torch first, CPU wheel: a plain `torch` would pull a multi-GB CUDA build.
+# Point pip at a CPU-only torch index of your choice (PIP_INDEX_URL) when building outside the lab.
+RUN pip install --no-cache-dir torch==2.13.0
+COPY pyproject.toml README.md ./
+COPY pipeline ./pipeline
+COPY server ./server
+COPY robot_bridge ./robot_bridge
+COPY webui ./webui
+RUN pip install --no-cache-dir .
+ENTRYPOINT ["hrt1"]
+CMD ["--help"]
