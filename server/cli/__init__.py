@@ -16,6 +16,7 @@ from pipeline.errors import HRT1Error
 
 # module name inside server.cli  ->  one line for the overview
 VERBS: dict[str, str] = {
+    "quickstart": "the main job on the embedded sample scene",
     "synth": "generate a synthetic demo + live scene with ground truth",
     "show": "write a contact sheet (PNG) of a demo's frames, depth and masks",
     "check": "validate a demo folder and print what is wrong",
