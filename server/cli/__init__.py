@@ -23,6 +23,8 @@ VERBS: dict[str, str] = {
     "import_bag": "import a ROS 1 / ROS 2 bag into a demo folder",
     "robot": "the project's Fetch robot model (URDF, FK)",
     "bench": "benchmarks (synth, ...) printing figures and JSON",
+    "sim_robot": "run a simulated Fetch on the zenoh robot bridge",
+    "plan": "plan a robot trajectory (refine, base, joints, TOPP-RA) for a reference",
 }
 
 

@@ -1,0 +1,195 @@
+"""The planning pipeline: refine -> Stage I -> Stage II -> TOPP-RA -> metrics, for each method.
+
+Methods (one explicit registry, :data:`METHODS`):
+
+* ``hrt1``  — ours: the paper's costs and bounds, solved by the structured Levenberg–Marquardt
+  solver of :mod:`.stage2` (and :mod:`.stage1`).
+* ``ik``    — the paper's baseline's execution (DITTO): per-waypoint damped least-squares IK
+  on the raw reference (no refinement), seeded from the previous waypoint (:func:`pipeline.robot.ik.solve_ik_trajectory`), skipping
+  waypoints without a solution. No Stage I of its own: it uses the base of ``hrt1``'s Stage I.
+* ``paper`` — the paper's formulation solved directly by CasADi + Ipopt (exact m-point costs,
+  cold start, 100 iterations), :mod:`.baselines`.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ..errors import InputError, NoSolutionFound
+from ..geometry import invert
+from .collision_field import PointCloudField
+from .config import PlanConfig
+from .costs import GoalModel, sample_gripper_points, standoff_pose
+from .kinematics import ArmKinematics
+from .metrics import tracking_metrics
+from .reference import PlanRequest
+from .refine import RefineResult, refine_reference
+from .result import Plan, PlanStatus, Stage1Result
+from .spheres import RobotSpheres
+from .stage1 import solve_stage1
+from .stage2 import solve_stage2
+from .timing import time_parameterize
+
+log = logging.getLogger(__name__)
+
+METHODS: dict[str, str] = {
+    "hrt1": "paper costs and bounds, structured Levenberg-Marquardt solver (ours)",
+    "ik": "per-waypoint DLS IK seeded from the previous waypoint, skipping failures (DITTO)",
+    "paper": "paper formulation, CasADi + Ipopt, cold start, 100 iterations",
+}
+
+
+@dataclass(frozen=True)
+class PlanningRobot:
+    """Model-derived data shared by every plan at one torso height."""
+
+    model: object
+    kin: ArmKinematics
+    spheres: RobotSpheres
+    goal: GoalModel
+    gripper_points: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    vlim: np.ndarray
+    torso: float
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(self.model.arm_joints)
+
+    def neutral_arm(self) -> np.ndarray:
+        cfg = self.model.neutral_config()
+        return np.array([cfg[n] for n in self.model.arm_joints], dtype=np.float64)
+
+
+@lru_cache(maxsize=8)
+def planning_robot(torso: float = 0.0, m: int = 200, seed: int = 0, opening: float = 0.10) -> PlanningRobot:
+    from ..robot.model import FetchModel
+    from .config import GripperPointsConfig
+
+    model = FetchModel.default()
+    pts = sample_gripper_points(GripperPointsConfig(m=m, seed=seed, opening=opening))
+    return PlanningRobot(model=model, kin=ArmKinematics.from_model(model, torso),
+                         spheres=RobotSpheres.from_model(model, torso), goal=GoalModel.from_points(pts),
+                         gripper_points=pts, lower=np.array(model.arm_lower), upper=np.array(model.arm_upper),
+                         vlim=np.array(model.arm_velocity_limit), torso=float(torso))
+
+
+def _ik_fallback(robot: PlanningRobot):
+    from ..robot.ik import solve_ik
+
+    def f(T, q_seed):
+        return solve_ik(robot.model, T, q_seed, robot.torso, restarts=6, rng=0).q
+    return f
+
+
+def segment_dt(kept_indices: np.ndarray, dt: float, approach_dt: float) -> np.ndarray:
+    """Δt of the standoff segment, then dt × (REF frames between consecutive kept poses)."""
+    gaps = np.diff(np.asarray(kept_indices)).astype(np.float64)
+    return np.concatenate([[approach_dt], dt * gaps])
+
+
+def gripper_states(kept_indices, grasp_index, release_index) -> np.ndarray:
+    """Closed (True) per waypoint: from the grasp row until before the release row."""
+    k = np.asarray(kept_indices)
+    closed = np.zeros(len(k) + 1, dtype=bool)
+    if grasp_index is not None:
+        end = release_index if release_index is not None else np.inf
+        closed[1:] = (k >= grasp_index) & (k < end)
+    return closed
+
+
+def build_field(points_x, T_grasp_x, cfg: PlanConfig) -> PointCloudField | None:
+    if points_x is None:
+        return None
+    near = None if T_grasp_x is None else T_grasp_x[:3, 3][None]
+    return PointCloudField.build(points_x, max_distance=0.5, ignore_near=near,
+                                 ignore_radius=cfg.stage2.grasp_ignore_radius, voxel=0.01)
+
+
+def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
+         config: PlanConfig = PlanConfig(), robot: PlanningRobot | None = None,
+         raise_on_failure: bool = True) -> Plan:
+    """Plan a trajectory for ``request``; raises NoSolutionFound when there is no plan."""
+    if method not in METHODS:
+        raise InputError(f"method must be one of {sorted(METHODS)}, got {method!r}")
+    robot = robot or planning_robot(round(request.torso_lift, 6), config.gripper.m, config.gripper.seed,
+                                    config.gripper.opening)
+    seconds: dict[str, float] = {}
+    q_start = robot.neutral_arm() if request.q_start is None else request.q_start
+    bad = np.flatnonzero((q_start < robot.lower - 1e-6) | (q_start > robot.upper + 1e-6))
+    if len(bad):
+        j = int(bad[0])
+        raise InputError(f"q_start: joint {robot.joint_names[j]} = {q_start[j]:.4f} rad is outside "
+                         f"[{robot.lower[j]:.4f}, {robot.upper[j]:.4f}]")
+    t = time.perf_counter()
+    if method == "ik":  # DITTO executes the raw reference: no outlier removal, no smoothing
+        ref = RefineResult(T_be=request.T_be.copy(), kept_indices=np.arange(len(request.T_be)), dropped=())
+    else:
+        ref = refine_reference(request.T_be, request.grasp_index, request.release_index, config.refine)
+    seconds["refine"] = time.perf_counter() - t
+
+    # Stage I
+    stage1: Stage1Result | None = None
+    T_bx = np.eye(4)
+    if not fixed_base:
+        if method == "paper":
+            from .baselines import paper_stage1
+
+            T_s1 = np.concatenate([standoff_pose(ref.T_be[0], config.stage2.standoff)[None], ref.T_be])
+            stage1 = paper_stage1(robot, T_s1, q_start, config.stage1, request.points_b)
+        else:
+            # the standoff is a Stage II target too: it is one of Stage I's samples (ours)
+            T_s1 = np.concatenate([standoff_pose(ref.T_be[0], config.stage2.standoff)[None], ref.T_be])
+            stage1 = solve_stage1(robot.kin, robot.goal, T_s1, q_start, robot.lower, robot.upper,
+                                  config.stage1, request.points_b)
+        seconds["stage1"] = stage1.stats.seconds
+        T_bx = stage1.T_bx
+    T_xb = invert(T_bx)
+    T_xe = T_xb[None] @ ref.T_be
+    points_x = None if request.points_b is None else request.points_b @ T_xb[:3, :3].T + T_xb[:3, 3]
+    T_target = np.concatenate([standoff_pose(T_xe[0], config.stage2.standoff)[None], T_xe])
+    dt = segment_dt(ref.kept_indices, config.stage2.dt, config.stage2.approach_dt)
+    grasp_row = None
+    if request.grasp_index is not None:
+        grasp_row = T_xe[int(np.flatnonzero(ref.kept_indices == request.grasp_index)[0])]
+    field = build_field(points_x, grasp_row, config)
+
+    # Stage II
+    kept = ref.kept_indices
+    if method == "hrt1":
+        s2 = solve_stage2(robot.kin, robot.goal, T_target, dt, q_start, robot.lower, robot.upper,
+                          robot.vlim, config.stage2, spheres=robot.spheres, field=field,
+                          ref_indices=kept, raise_on_failure=raise_on_failure,
+                          ik_fallback=_ik_fallback(robot))
+    elif method == "paper":
+        from .baselines import paper_stage2
+
+        s2 = paper_stage2(robot, T_target, dt, q_start, config.stage2, field, kept, raise_on_failure)
+    else:
+        from .baselines import ik_stage2
+
+        s2, keep_mask = ik_stage2(robot, T_target, dt, q_start, config.stage2, field)
+        kept = kept[keep_mask[1:]]
+    seconds["stage2"] = s2.stats.seconds
+
+    # TOPP-RA on the cumulative optimization time as path parameter
+    s_w = np.concatenate([[0.0], np.cumsum(s2.dt)])
+    timed = time_parameterize(s2.q, robot.vlim, config.timing, s_waypoints=s_w)
+    seconds["toppra"] = timed.seconds
+    rv, ra = timed.max_ratios()
+    if rv > 1 + config.timing.tolerance or ra > 1 + config.timing.tolerance:
+        raise NoSolutionFound("timed trajectory exceeds the joint limits", status=PlanStatus.LIMITS_VIOLATED.value)
+    T_fk_b = T_bx[None] @ robot.kin.fk(s2.q[1:])
+    ref_rows = np.searchsorted(ref.kept_indices, kept)
+    metrics = tracking_metrics(T_fk_b, ref.T_be[ref_rows])
+    return Plan(method=method, joint_names=robot.joint_names,
+                base=np.zeros(3) if stage1 is None else stage1.base.copy(), q_waypoints=s2.q,
+                kept_indices=kept, dropped=ref.dropped,
+                gripper_closed=gripper_states(kept, request.grasp_index, request.release_index),
+                torso_lift=request.torso_lift, timed=timed, stage1=stage1, stage2=s2,
+                metrics=metrics, seconds=seconds)

@@ -1,0 +1,444 @@
+"""Stage II: the joint trajectory that tracks the reference (HRT1, Stage II objective).
+
+Variables: configurations q_0..q_T (q_0 tracks the standoff pose, 0.20 m back along the first
+reference pose's approach axis; q_i, i ≥ 1, the kept reference poses) and segment velocities
+q̇_i = (q_{i+1} − q_i)/Δt_i (the paper's q_{i+1} = q_i + q̇_i Δt, eliminated). Objective:
+
+.. math::
+
+    \\min_{q}\\ \\sum_{i=0}^{T} \\lambda\\, c_{goal}(FK(q_i), T_i)
+      + \\lambda_1 \\sum_{i} c_{collision}(q_i) + \\lambda_2 \\sum_{i=0}^{T-1} \\lVert \\dot q_i \\rVert^2
+
+subject to q_min ≤ q_i ≤ q_max and |q̇_i| ≤ q̇_max (per joint), with λ = 150, λ1 = 0.02,
+λ2 = 0.01. The robot is at rest at both ends (q̇_0 = q̇_T = 0 in the paper): with a fixed Δt a
+literal q̇_0 = 0 would force q_1 = q_0 and collapse the standoff onto the first pose, so rest
+at the ends is imposed where it has meaning, by the time parameterization (TOPP-RA starts and
+ends at zero speed). Δt_i is 0.1 s times the number of REF frames between kept poses (so
+dropping near-duplicates keeps real time), and ``approach_dt`` for the standoff segment.
+
+Solver (ours): Levenberg–Marquardt on the least-squares residuals of all terms. The goal term
+uses the exact 12-residual form of c_goal (:class:`.costs.GoalModel`); velocity residuals
+couple only neighbouring nodes, so the Gauss–Newton normal matrix is block tridiagonal with
+diagonal off-diagonal blocks, i.e. banded with half-bandwidth n = 7, and each step is one
+banded Cholesky solve (LAPACK pbsv via ``scipy.linalg.solveh_banded``), O(T n³). Bounds:
+joint positions by projection of every step onto the box; velocity bounds by a quadratic
+penalty on the excess over (1 − margin)·limit, raised ×10 until met, followed by an exact
+feasibility projection (a forward rate limiter, which always yields a sequence inside both the
+box and the velocity bounds). Warm start: damped least-squares IK on every ``warm_stride``-th
+node, each seeded from the previous one, linearly interpolated in joint space.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, solveh_banded
+
+from ..errors import InputError
+from .collision_field import PointCloudField
+from .config import Stage2Config
+from .costs import GoalModel
+from .kinematics import ArmKinematics
+from .metrics import per_pose_errors
+from .result import PlanStatus, SolverStats, Stage2Result
+from .spheres import RobotSpheres
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrajectoryProblem:
+    """Everything Stage II needs, in the planning base frame."""
+
+    kin: ArmKinematics
+    goal: GoalModel
+    T_target: np.ndarray  # (N, 4, 4)
+    dt: np.ndarray  # (N-1,) [s]
+    lower: np.ndarray  # (n,)
+    upper: np.ndarray  # (n,)
+    vlim: np.ndarray  # (n,) [rad/s]
+    cfg: Stage2Config
+    spheres: RobotSpheres | None = None
+    field: PointCloudField | None = None
+    lambda_collision: float | None = None  # overrides cfg (escalation)
+
+    def __post_init__(self):
+        self.f_ref = self.goal.features(self.T_target)
+        self.N = len(self.T_target)
+        self.n = self.kin.n
+        self.cap = self.vlim[None, :] * self.dt[:, None]  # (N-1, n) max |Δq| per segment
+        self.mu_v = 1e3  # velocity-bound penalty weight (raised by the solver)
+        self._cache = None  # candidate pairs / spheres near contact, see _candidates
+        if self.lambda_collision is None:
+            self.lambda_collision = self.cfg.lambda_collision
+
+    # ------------------------------------------------------------------ residual pieces
+
+    def evaluate(self, Q: np.ndarray, jac: bool = True):
+        """Cost and (optionally) the banded Gauss–Newton system.
+
+        Returns ``cost, terms, H (N, n, n), g (N, n), off (N-1, n)`` where ``off`` is the
+        diagonal of the (i, i+1) blocks.
+        """
+        cfg = self.cfg
+        G, W, O = self.kin.joint_frames(Q)
+        T = G[:, -1] @ self.kin.M
+        lam = cfg.lambda_goal
+        terms = {}
+        if jac:
+            p = T[:, None, :3, 3]
+            Jv = np.swapaxes(np.cross(W, p - O), 1, 2)
+            J = np.concatenate([Jv, np.swapaxes(W, 1, 2)], axis=1)
+            r, Jr = self.goal.residual_jac(T, J, self.f_ref)
+            H = lam * np.einsum("bri,brj->bij", Jr, Jr)
+            g = lam * np.einsum("bri,br->bi", Jr, r)
+        else:
+            r = self.goal.features(T) - self.f_ref
+        terms["goal"] = lam * float(np.sum(r * r))
+        # velocity cost and velocity-bound penalty (both per segment and joint)
+        D = np.diff(Q, axis=0)
+        a = cfg.lambda_velocity / self.dt[:, None] ** 2 * np.ones_like(D)
+        terms["velocity"] = float(np.sum(a * D * D))
+        c = (1.0 - cfg.velocity_margin) * self.cap
+        exc = np.maximum(np.abs(D) - c, 0.0)
+        wv = self.mu_v / self.cap**2
+        terms["velocity_bound"] = float(np.sum(wv * exc * exc))
+        if jac:
+            act = exc > 0
+            # d/dD of ½-less form: cost = a D² + wv exc²  ->  grad 2(aD + wv exc sign), GN 2(a + wv[act])
+            gD = a * D + wv * exc * np.sign(D)
+            hD = a + wv * act
+            g[:-1] -= gD
+            g[1:] += gD
+            H[:-1] += _diag_embed(hD)
+            H[1:] += _diag_embed(hD)
+            off = -hD
+        # collisions
+        coll = 0.0
+        if self.spheres is not None:
+            C = self._sphere_centers(G)
+            lam1 = self.lambda_collision
+            cache = self._candidates(C)
+            if cache["scene_b"] is not None and len(cache["scene_b"]):
+                rho = self.spheres.radius + cfg.collision_margin
+                b, s = cache["scene_b"], cache["scene_s"]
+                d, grad = self.field.distance(C[b, s], upper=float(rho.max()) + 1e-3)
+                h = np.maximum(rho[s] - d, 0.0)
+                coll += lam1 * float(np.sum(h * h))
+                act = h > 0
+                if jac and np.any(act):
+                    b, s, h, grad = b[act], s[act], h[act], grad[act]
+                    Jc = self._point_jac(W, O, C[b, s], self.spheres.depth[s], b)  # (K, 3, n)
+                    Jh = -np.einsum("ki,kij->kj", grad, Jc)
+                    _scatter(H, g, b, Jh, h, lam1)
+            sc, sc_terms = self._self_collision(C, W, O, jac)
+            coll += lam1 * sc
+            if jac and sc_terms is not None:
+                b, Jh, hv = sc_terms
+                _scatter(H, g, b, Jh, hv, lam1)
+        terms["collision"] = coll
+        cost = sum(terms.values())
+        if not jac:
+            return cost, terms
+        return cost, terms, H, g, off
+
+    _SLACK = 0.10  # [m] candidate lists hold everything within margin + this
+
+    def _candidates(self, C: np.ndarray) -> dict:
+        """Sphere (scene) and sphere-pair (self) candidates that can have a non-zero hinge.
+
+        Built with an extra ``_SLACK`` and reused while no sphere has moved more than half of
+        it since (a distance changes at most by the displacement, twice for a pair), so the
+        reuse is exact, not an approximation.
+        """
+        c = self._cache
+        if c is not None and c["C"].shape == C.shape:
+            if np.max(np.linalg.norm(C - c["C"], axis=-1)) < self._SLACK / 2:
+                return c
+        cfg, sp = self.cfg, self.spheres
+        c = {"C": C.copy(), "scene_b": None, "scene_s": None}
+        if self.field is not None and not self.field.empty:
+            rho = sp.radius + cfg.collision_margin
+            d, _ = self.field.distance(C, upper=float(rho.max()) + self._SLACK)
+            b, s = np.nonzero(d < rho[None, :] + self._SLACK)
+            c["scene_b"], c["scene_s"] = b, s
+        b, i, j, _, _, sd = sp.self_pairs(C, cfg.self_collision_margin + self._SLACK)
+        keep = sd < cfg.self_collision_margin + self._SLACK
+        c["pair"] = (b[keep], i[keep], j[keep])
+        self._cache = c
+        return c
+
+    def _sphere_centers(self, G: np.ndarray) -> np.ndarray:
+        s = self.spheres
+        Gk = G[:, s.depth]
+        return np.einsum("bsij,sj->bsi", Gk[..., :3, :3], s.c0) + Gk[..., :3, 3]
+
+    def _point_jac(self, W, O, c, depth, b) -> np.ndarray:
+        """Jacobians (K, 3, n) of points c (K, 3) on links of ``depth`` at nodes ``b``."""
+        r = c[:, None, :] - O[b]  # (K, n, 3)
+        Jc = np.cross(W[b], r)
+        Jc *= (np.arange(self.n)[None, :] < depth[:, None])[..., None]
+        return np.swapaxes(Jc, 1, 2)
+
+    def _self_collision(self, C: np.ndarray, W, O, jac: bool):
+        """Σ over checked sphere pairs of the self-collision hinge², and its GN rows."""
+        s, S = self.spheres, self.spheres.n_arm
+        b, i, j = self._cache["pair"]
+        b, i, j, h, u, _ = s.pair_terms(C, b, i, j, self.cfg.self_collision_margin)
+        act = h > 0
+        if not np.any(act):
+            return 0.0, None
+        b, i, j, h, u = b[act], i[act], j[act], h[act], u[act]
+        total = float(np.sum(h * h))
+        if not jac:
+            return total, None
+        Ja = self._point_jac(W, O, C[b, i], s.depth[i], b)
+        arm = j < S
+        if np.any(arm):
+            jb = j[arm]
+            Ja[arm] -= self._point_jac(W, O, C[b[arm], jb], s.depth[jb], b[arm])
+        return total, (b, -np.einsum("ki,kij->kj", u, Ja), h)
+
+    # ------------------------------------------------------------------ diagnostics
+
+    def clearances(self, Q: np.ndarray) -> tuple[float, float]:
+        """Min scene clearance (sphere surface to nearest point) and min self distance [m]."""
+        if self.spheres is None:
+            return float("inf"), float("inf")
+        G, W, O = self.kin.joint_frames(Q)
+        C = self._sphere_centers(G)
+        scene = float("inf")
+        if self.field is not None and not self.field.empty:
+            d, _ = self.field.distance(C, upper=2.0)
+            scene = float(np.min(d - self.spheres.radius[None, :]))
+        _, _, _, _, _, sd = self.spheres.self_pairs(C, 0.05)
+        selfd = float(sd.min()) if len(sd) else float("inf")
+        return scene, selfd
+
+
+def _diag_embed(v: np.ndarray) -> np.ndarray:
+    out = np.zeros(v.shape + (v.shape[-1],))
+    idx = np.arange(v.shape[-1])
+    out[..., idx, idx] = v
+    return out
+
+
+def _scatter(H, g, b, Jh, h, w):
+    """Add w·Σ r² with rows r = h (K) and Jacobians Jh (K, n) at nodes b into H, g."""
+    np.add.at(H, b, w * np.einsum("ki,kj->kij", Jh, Jh))
+    np.add.at(g, b, w * Jh * h[:, None])
+
+
+def _banded(H: np.ndarray, off: np.ndarray, damp: np.ndarray) -> np.ndarray:
+    """Upper banded storage (n+1, N n) of the block-tridiagonal matrix (diag blocks H + damp)."""
+    N, n, _ = H.shape
+    ab = np.zeros((n + 1, N * n))
+    Hd = H.copy()
+    idx = np.arange(n)
+    Hd[:, idx, idx] += damp
+    for d in range(n):
+        # entries H[k-d, k] for k = d..n-1 of each block
+        k = np.arange(d, n)
+        vals = Hd[:, k - d, k]  # (N, n-d)
+        cols = (np.arange(N)[:, None] * n + k[None, :]).ravel()
+        ab[n - d, cols] = vals.ravel()
+    ab[0, n:] = off.ravel()
+    return ab
+
+
+def rate_limit(Q: np.ndarray, lower, upper, cap: np.ndarray) -> np.ndarray:
+    """A sequence inside the box and |q_{i+1} − q_i| ≤ cap_i, close to Q (forward limiter)."""
+    X = np.clip(Q, lower, upper)
+    for i in range(len(X) - 1):
+        X[i + 1] = np.clip(X[i + 1], X[i] - cap[i], X[i] + cap[i])
+    return X
+
+
+# ---------------------------------------------------------------------- warm start
+
+def ik_point(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, q_seed: np.ndarray,
+             lower, upper, iters: int = 30, tol: float = 1e-12, good: float = 0.0) -> np.ndarray:
+    """Damped least-squares IK on the c_goal residuals, seeded (and mildly regularised) at q_seed."""
+    f_ref = goal.features(T_target[None])
+    q = np.clip(q_seed.astype(np.float64), lower, upper)
+    mu = 1e-3
+    T, J = kin.fk_jac(q[None])
+    r, Jr = goal.residual_jac(T, J, f_ref)
+    cost = float(r @ r.T) if r.ndim == 1 else float(np.sum(r * r))
+    for _ in range(iters):
+        A = Jr[0].T @ Jr[0]
+        gvec = Jr[0].T @ r[0]
+        step = -np.linalg.solve(A + mu * (np.diag(np.diag(A)) + 1e-6 * np.eye(len(q))), gvec)
+        qn = np.clip(q + step, lower, upper)
+        Tn, Jn = kin.fk_jac(qn[None])
+        rn, Jrn = goal.residual_jac(Tn, Jn, f_ref)
+        cn = float(np.sum(rn * rn))
+        if cn < cost:
+            q, r, Jr = qn, rn, Jrn
+            done = cost - cn < tol * max(cost, 1e-30) or cn < max(good, 1e-14)
+            cost = cn
+            mu = max(mu * 0.3, 1e-9)
+            if done:
+                break
+        else:
+            mu *= 10.0
+            if mu > 1e8:
+                break
+    return q
+
+
+def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None) -> np.ndarray:
+    """Sequential IK on every ``warm_stride``-th node (seeded from the previous), interpolated.
+
+    ``ik_fallback(T, q_seed) -> q`` (e.g. the robot's IK with random restarts) is tried where
+    the local IK stays farther than 1 mm / 0.01 rad from the target.
+    """
+    stride = prob.cfg.warm_stride
+    N = prob.N
+    # node 1 (the first reference pose) first, from q_start; the standoff (node 0) is then
+    # seeded from node 1's answer so both lie on the same IK branch, a short move apart
+    keys = sorted(set([0, 1] + list(range(1, N, stride)) + [N - 1]))
+    order = [1, 0] + [k for k in keys if k > 1]
+    sol = {}
+    q = q_start
+    for i in order:
+        seed = sol[1] if i == 0 else q
+        q_i = ik_point(prob.kin, prob.goal, prob.T_target[i], seed, prob.lower, prob.upper, iters=20,
+                       tol=1e-3, good=prob.goal.m * 4e-8)
+        if ik_fallback is not None:
+            et, er = per_pose_errors(prob.kin.fk(q_i[None]), prob.T_target[i][None])
+            if et[0] > 1e-3 or er[0] > 1e-2:
+                q_alt = np.asarray(ik_fallback(prob.T_target[i], seed), dtype=np.float64)
+                et2, er2 = per_pose_errors(prob.kin.fk(q_alt[None]), prob.T_target[i][None])
+                if et2[0] + 0.1 * er2[0] < et[0] + 0.1 * er[0]:
+                    q_i = q_alt
+        sol[i] = q_i
+        if i != 0:
+            q = q_i
+    Qk = np.array([sol[k] for k in keys])
+    Q = np.empty((N, prob.n))
+    for j in range(prob.n):
+        Q[:, j] = np.interp(np.arange(N), keys, Qk[:, j])
+    return Q
+
+
+# ---------------------------------------------------------------------- solver
+
+def solve_lm(prob: TrajectoryProblem, Q0: np.ndarray, max_iterations: int) -> tuple[np.ndarray, int, bool, float, dict]:
+    """Projected Levenberg–Marquardt with banded normal equations; raises the velocity penalty
+    until the bounds hold with the margin. Returns Q, iterations, converged, cost, terms."""
+    Q = np.clip(Q0, prob.lower, prob.upper)
+    cost, terms, H, g, off = prob.evaluate(Q)
+    mu = 1e-4
+    it = 0
+    converged = False
+    while it < max_iterations:
+        it += 1
+        diagH = np.einsum("bii->bi", H)
+        damp = mu * (diagH + 1e-9) + 1e-12
+        try:
+            step = solveh_banded(_banded(H, off, damp), -g.ravel(), lower=False, check_finite=False)
+        except LinAlgError:
+            mu *= 10.0
+            continue
+        Qn = np.clip(Q + step.reshape(Q.shape), prob.lower, prob.upper)
+        res = prob.evaluate(Qn)
+        cn = res[0]
+        if cn < cost:
+            rel = (cost - cn) / max(cost, 1e-300)
+            Q, (cost, terms, H, g, off) = Qn, res
+            mu = max(mu * 0.2, 1e-10)
+            small = rel < prob.cfg.tol or np.max(np.abs(step)) < 1e-7
+        else:
+            mu *= 8.0
+            small = mu > 1e6
+        if small:
+            D = np.abs(np.diff(Q, axis=0)) / prob.cap
+            if D.max() <= 1.0 - prob.cfg.velocity_margin / 2 or prob.mu_v >= 1e9:
+                converged = True
+                break
+            prob.mu_v *= 10.0
+            cost, terms, H, g, off = prob.evaluate(Q)
+            mu = 1e-4
+    return Q, it, converged, cost, terms
+
+
+def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: np.ndarray,
+                 q_start: np.ndarray, lower, upper, vlim, cfg: Stage2Config = Stage2Config(),
+                 spheres: RobotSpheres | None = None, field: PointCloudField | None = None,
+                 Q_init: np.ndarray | None = None, ref_indices: np.ndarray | None = None,
+                 raise_on_failure: bool = True, ik_fallback=None) -> Stage2Result:
+    """Solve Stage II for targets T_target (T+1, 4, 4) (standoff first) in the planning frame.
+
+    Raises :class:`NoSolutionFound` (status UNREACHABLE / COLLISION) with the REF indices of
+    the failing waypoints in ``details`` unless ``raise_on_failure`` is False.
+    """
+    from ..errors import NoSolutionFound
+
+    t0 = time.perf_counter()
+    T_target = np.asarray(T_target, dtype=np.float64)
+    if T_target.ndim != 3 or len(T_target) < 2:
+        raise InputError(f"Stage II needs at least 2 targets (standoff + 1), got {T_target.shape}")
+    dt = np.asarray(dt, dtype=np.float64)
+    if dt.shape != (len(T_target) - 1,) or np.any(dt <= 0):
+        raise InputError(f"dt: expected {len(T_target) - 1} positive segment durations, got {dt.shape}")
+    prob = TrajectoryProblem(kin=kin, goal=goal, T_target=T_target, dt=dt, lower=np.asarray(lower),
+                             upper=np.asarray(upper), vlim=np.asarray(vlim), cfg=cfg,
+                             spheres=spheres, field=field)
+    Q = (warm_start(prob, np.asarray(q_start, dtype=np.float64), ik_fallback) if Q_init is None
+         else np.asarray(Q_init))
+    t_warm = time.perf_counter() - t0
+    Q, iters, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
+    # collision escalation: raise λ1 while the spheres penetrate the scene or the robot
+    scene, selfd = prob.clearances(Q)
+    for factor in cfg.collision_escalation:
+        if min(scene, selfd) >= 0.0:
+            break
+        prob.lambda_collision = cfg.lambda_collision * factor
+        Q, it2, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
+        iters += it2
+        scene, selfd = prob.clearances(Q)
+    Q = rate_limit(Q, prob.lower, prob.upper, prob.cap)
+    scene, selfd = prob.clearances(Q)
+    T_fk = kin.fk(Q)
+    et, er = per_pose_errors(T_fk, T_target)
+    qd = np.diff(Q, axis=0) / dt[:, None]
+    vel_ratio = float(np.max(np.abs(qd) / prob.vlim[None, :])) if len(qd) else 0.0
+    seconds = time.perf_counter() - t0
+    unreached = np.flatnonzero((et > cfg.reach_tol_m) | (er > cfg.reach_tol_rad))
+    if len(unreached):
+        status = PlanStatus.UNREACHABLE
+    elif min(scene, selfd) < 0.0:
+        status = PlanStatus.COLLISION
+    elif not converged:
+        status = PlanStatus.MAX_ITERATIONS
+    else:
+        status = PlanStatus.SUCCESS
+    stats = SolverStats(iterations=iters, seconds=seconds, cost=float(cost), converged=converged,
+                        message=f"warm start {t_warm * 1e3:.1f} ms", cost_terms=terms)
+    result = Stage2Result(status=status, q=Q, qd=qd, dt=dt, T_target=T_target, trans_err=et,
+                          rot_err=er, max_vel_ratio=vel_ratio, min_clearance=scene,
+                          min_self_distance=selfd, stats=stats)
+    if raise_on_failure and status in (PlanStatus.UNREACHABLE, PlanStatus.COLLISION):
+        nodes = unreached if status == PlanStatus.UNREACHABLE else np.array([], dtype=int)
+        ref = _node_to_ref(nodes, ref_indices)
+        what = ("waypoints out of reach (REF rows; -1 = standoff): " + _fmt(ref)
+                if status == PlanStatus.UNREACHABLE else
+                f"the arm collides (scene clearance {scene * 1000:.1f} mm, self {selfd * 1000:.1f} mm)")
+        raise NoSolutionFound(f"Stage II: no plan: {what}", status=status.value,
+                              details={"unreachable": ref, "result": result})
+    return result
+
+
+def _node_to_ref(nodes: np.ndarray, ref_indices) -> list[int]:
+    if ref_indices is None:
+        return [int(i) - 1 for i in nodes]
+    ref = np.asarray(ref_indices)
+    return [-1 if i == 0 else int(ref[i - 1]) for i in nodes]
+
+
+def _fmt(ix: list[int], k: int = 20) -> str:
+    s = ", ".join(map(str, ix[:k]))
+    return s + (f", ... ({len(ix)} in all)" if len(ix) > k else f" ({len(ix)} in all)")

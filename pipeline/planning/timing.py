@@ -1,0 +1,112 @@
+"""Time parameterization of the planned joint path with TOPP-RA (Pham & Pham, 2018).
+
+The waypoints q_0..q_T are interpolated by a clamped cubic spline over a path parameter
+(the optimization's cumulative time, so the shape follows the planned velocities); TOPP-RA
+then finds the time-optimal speed profile under joint velocity and acceleration limits, at rest
+at both ends (q̇_0 = q̇_T = 0). TOPP-RA enforces the limits at its grid points only, so the
+sampled output is checked everywhere; if any sample exceeds a limit by more than the tolerance
+(1 %), the limits are shrunk by the excess and the parameterization is repeated.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError, NoSolutionFound
+from .config import TimingConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TimedTrajectory:
+    """Sampled timed trajectory: t (K,), q, qd, qdd (K, n); waypoint_times (T+1,)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    waypoint_times: np.ndarray
+    velocity_limit: np.ndarray
+    acceleration_limit: np.ndarray
+    seconds: float  # [s] wall time of the parameterization
+    retries: int
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def max_ratios(self) -> tuple[float, float]:
+        """max |q̇|/limit and max |q̈|/limit over all samples."""
+        return (float(np.max(np.abs(self.qd) / self.velocity_limit)),
+                float(np.max(np.abs(self.qdd) / self.acceleration_limit)))
+
+
+def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig = TimingConfig(),
+                      s_waypoints=None) -> TimedTrajectory:
+    """TOPP-RA over the waypoints (T+1, n); ``s_waypoints`` the path parameter of each (default:
+    cumulative joint-space distance)."""
+    import toppra as ta
+    import toppra.algorithm as algo
+    from toppra import constraint
+
+    t0 = time.perf_counter()
+    Q = np.asarray(q_waypoints, dtype=np.float64)
+    if Q.ndim != 2 or len(Q) < 2 or not np.all(np.isfinite(Q)):
+        raise InputError(f"q_waypoints: need finite (T+1 >= 2, n), got {Q.shape}")
+    vmax = np.asarray(velocity_limit, dtype=np.float64) * cfg.velocity_scale
+    amax = np.full(Q.shape[1], cfg.acceleration_limit * cfg.acceleration_scale)
+    if s_waypoints is None:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Q, axis=0), axis=1))])
+    else:
+        s = np.asarray(s_waypoints, dtype=np.float64).copy()
+    # drop repeated path points (a spline needs strictly increasing s)
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])
+    keep_q = np.concatenate([[True], np.linalg.norm(np.diff(Q, axis=0), axis=1) > 1e-9])
+    keep &= keep_q
+    if keep.sum() < 2:  # no motion at all: a single rest sample
+        return TimedTrajectory(t=np.zeros(1), q=Q[:1].copy(), qd=np.zeros((1, Q.shape[1])),
+                               qdd=np.zeros((1, Q.shape[1])), waypoint_times=np.zeros(len(Q)),
+                               velocity_limit=vmax, acceleration_limit=amax,
+                               seconds=time.perf_counter() - t0, retries=0)
+    s_k, Q_k = s[keep], Q[keep]
+    s_k = (s_k - s_k[0]) / (s_k[-1] - s_k[0])
+    path = ta.SplineInterpolator(s_k, Q_k, bc_type="clamped")
+    n_grid = int(min(2000, max(100, cfg.gridpoints_per_segment * len(s_k))))
+    grid = np.linspace(0.0, 1.0, n_grid)
+    scale_v, scale_a = 1.0, 1.0
+    for attempt in range(cfg.max_retries + 1):
+        pc_vel = constraint.JointVelocityConstraint(np.stack([-vmax * scale_v, vmax * scale_v], 1))
+        pc_acc = constraint.JointAccelerationConstraint(np.stack([-amax * scale_a, amax * scale_a], 1))
+        inst = algo.TOPPRA([pc_vel, pc_acc], path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
+        traj = inst.compute_trajectory(0.0, 0.0)
+        if traj is None:
+            raise NoSolutionFound("TOPP-RA found no feasible time parameterization",
+                                  status=str(inst.problem_data.return_code))
+        K = max(2, int(np.ceil(traj.duration / cfg.sample_dt)) + 1)
+        t = np.linspace(0.0, traj.duration, K)
+        q, qd, qdd = traj(t), traj(t, 1), traj(t, 2)
+        rv = float(np.max(np.abs(qd) / vmax))
+        ra = float(np.max(np.abs(qdd) / amax))
+        if rv <= 1.0 + cfg.tolerance and ra <= 1.0 + cfg.tolerance:
+            break
+        log.debug("TOPP-RA sample exceeds limits (v %.4f, a %.4f); shrinking", rv, ra)
+        scale_v /= max(rv, 1.0) * 1.002
+        scale_a /= max(ra, 1.0) * 1.002
+    else:
+        raise NoSolutionFound("TOPP-RA output exceeds the joint limits after retries",
+                              status="LIMITS_EXCEEDED", details={"vel_ratio": rv, "acc_ratio": ra})
+    # time of each waypoint: the constant-acceleration parametrizer's own time grid,
+    # dt_i = 2 (s_{i+1} - s_i) / (ṡ_i + ṡ_{i+1}), inverted at the waypoints' path parameters
+    data = inst.problem_data
+    g = np.asarray(data.gridpoints, dtype=np.float64)
+    sd = np.asarray(data.sd_vec, dtype=np.float64)
+    tg = np.concatenate([[0.0], np.cumsum(2.0 * np.diff(g) / np.maximum(sd[:-1] + sd[1:], 1e-12))])
+    s_w = np.clip((s - s[keep][0]) / (s[keep][-1] - s[keep][0]), 0.0, 1.0)
+    wt = np.interp(s_w, g, tg)
+    return TimedTrajectory(t=t, q=q, qd=qd, qdd=qdd, waypoint_times=wt, velocity_limit=vmax,
+                           acceleration_limit=amax, seconds=time.perf_counter() - t0,
+                           retries=attempt)

@@ -1,0 +1,204 @@
+"""Planning: costs, refinement, Stage I/II, TOPP-RA, metrics, bad input, CLI round trip."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError, NoSolutionFound
+from pipeline.geometry import make_T, planar_T, random_rotation
+from pipeline.planning import PlanConfig, PlanRequest, Stage2Config, plan, planning_robot
+from pipeline.planning.costs import GoalModel, c_goal_points, sample_gripper_points
+from pipeline.planning.metrics import tracking_metrics
+from pipeline.planning.refine import refine_reference
+from pipeline.planning.synthetic import add_noise, fk_reference, hand_like_reference, obstacle_cloud
+from pipeline.planning.timing import time_parameterize
+
+RNG = np.random.default_rng(42)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return planning_robot(0.0)
+
+
+def _random_T(rng, n):
+    return make_T(random_rotation(rng, n), rng.normal(0, 0.5, (n, 3)))
+
+
+def test_compact_goal_cost_equals_point_definition():
+    P = sample_gripper_points()
+    g = GoalModel.from_points(P)
+    A, B = _random_T(RNG, 20), _random_T(RNG, 20)
+    compact = np.sum((g.features(A) - g.features(B)) ** 2, axis=1)
+    np.testing.assert_allclose(compact, c_goal_points(A, B, P), rtol=1e-10, atol=1e-12)
+
+
+def test_goal_jacobian_matches_finite_differences(robot):
+    q = RNG.uniform(-1, 1, (3, 7))
+    f_ref = robot.goal.features(_random_T(RNG, 3))
+    T, J = robot.kin.fk_jac(q)
+    _, Jr = robot.goal.residual_jac(T, J, f_ref)
+    eps = 1e-6
+    for j in range(7):
+        dq = np.zeros(7)
+        dq[j] = eps
+        fp = robot.goal.features(robot.kin.fk(q + dq))
+        fm = robot.goal.features(robot.kin.fk(q - dq))
+        np.testing.assert_allclose(Jr[:, :, j], (fp - fm) / (2 * eps), atol=1e-6)
+
+
+def test_poe_kinematics_match_the_robot_model(robot):
+    for q in RNG.uniform(robot.lower / 2, robot.upper / 2, (5, 7)):
+        np.testing.assert_allclose(robot.kin.fk(q[None])[0], robot.model.arm_fk(q, 0.0), atol=1e-12)
+        np.testing.assert_allclose(robot.kin.fk_jac(q[None])[1][0], robot.model.arm_jacobian(q, 0.0), atol=1e-10)
+
+
+def test_refine_drops_outliers_and_duplicates_keeps_first():
+    T = hand_like_reference(120)
+    Tn, out = add_noise(T, np.random.default_rng(3), sigma_pos=0.002, sigma_rot=0.01, outlier_frac=0.05)
+    Tn = np.concatenate([Tn[:50], Tn[49:50], Tn[50:]])  # an exact duplicate at row 50
+    r = refine_reference(Tn, grasp_index=0, release_index=len(Tn) - 1)
+    dropped = {i: why for i, why in r.dropped}
+    out_rows = [i if i < 50 else i + 1 for i in out]
+    assert all(i in dropped and dropped[i].startswith("outlier") for i in out_rows)
+    assert dropped[50].startswith("near-duplicate")
+    assert r.kept_indices[0] == 0 and r.kept_indices[-1] == len(Tn) - 1
+    assert len(r.kept_indices) + len(r.dropped) == len(Tn)
+
+
+def _fk_request(robot, n, rng):
+    """FK of a smooth joint path that stays in limits and clear of self-collision."""
+    from pipeline.planning.stage2 import TrajectoryProblem
+
+    for _ in range(100):
+        T, Q = fk_reference(robot.kin, n, rng, amplitude=0.3)
+        if not ((Q >= robot.lower).all() and (Q <= robot.upper).all()):
+            continue
+        prob = TrajectoryProblem(kin=robot.kin, goal=robot.goal, T_target=T, dt=np.full(n - 1, 0.1),
+                                 lower=robot.lower, upper=robot.upper, vlim=robot.vlim,
+                                 cfg=Stage2Config(), spheres=robot.spheres)
+        if prob.clearances(Q)[1] > 0.02:
+            return T, Q
+    raise RuntimeError("no collision-free reference found")
+
+
+def test_stage2_tracks_reachable_reference_within_bounds(robot):
+    T, Q = _fk_request(robot, 80, np.random.default_rng(7))
+    req = PlanRequest.build(T, q_start=Q[0])
+    p = plan(req, "hrt1", fixed_base=True, robot=robot)
+    assert p.metrics.e_trans <= 2e-3 and p.metrics.e_rot <= 0.02
+    assert p.stage2.max_vel_ratio <= 1.0 + 1e-9
+    q = p.q_waypoints
+    assert (q >= robot.lower - 1e-12).all() and (q <= robot.upper + 1e-12).all()
+    steps = np.abs(np.diff(q, axis=0))
+    assert (steps <= robot.vlim * p.stage2.dt[:, None] + 1e-9).all()
+    rv, ra = p.timed.max_ratios()
+    assert rv <= 1.01 and ra <= 1.01
+    d = p.to_json()
+    assert len(d["q_waypoints"]) == len(d["kept_indices"]) + 1
+
+
+def test_velocity_bounds_hold_when_the_reference_is_too_fast(robot):
+    T, Q = _fk_request(robot, 40, np.random.default_rng(11))
+    cfg = PlanConfig(stage2=Stage2Config(dt=0.01, reach_tol_m=1.0, reach_tol_rad=3.0))
+    p = plan(PlanRequest.build(T, q_start=Q[0]), "hrt1", fixed_base=True, config=cfg, robot=robot)
+    assert 0.9 < p.stage2.max_vel_ratio <= 1.0 + 1e-9  # bound active and held
+
+
+def test_collision_clearance_with_obstacles(robot):
+    T = hand_like_reference(60)
+    pts = obstacle_cloud(T, np.random.default_rng(0))
+    p = plan(PlanRequest.build(T, points_b=pts, grasp_index=0, release_index=59), "hrt1",
+             fixed_base=True, robot=robot)
+    assert p.stage2.min_clearance >= 0.0 and p.stage2.min_self_distance >= 0.0
+
+
+def test_stage1_recovers_a_base_move(robot):
+    T, Q = _fk_request(robot, 40, np.random.default_rng(5))
+    A = planar_T(0.4, -0.2, 0.3)
+    req = PlanRequest.build(A[None] @ T, q_start=Q[0])
+    p = plan(req, "hrt1", fixed_base=False, robot=robot)
+    assert p.stage1 is not None and np.max(p.stage1.trans_err) < 2e-3
+    assert p.metrics.e_trans <= 2e-3 and p.metrics.e_rot <= 0.02
+
+
+def test_noisy_reference_beats_ik_against_clean(robot):
+    T = hand_like_reference(100)
+    Tn, _ = add_noise(T, np.random.default_rng(1))
+    req = PlanRequest.build(Tn, grasp_index=0, release_index=99)
+    errs = {}
+    for method in ("hrt1", "ik"):
+        p = plan(req, method, fixed_base=True, robot=robot)
+        rows = p.kept_indices
+        T_fk = robot.kin.fk(p.q_waypoints[1:])
+        errs[method] = tracking_metrics(T_fk, T[rows])
+    assert errs["hrt1"].e_trans < errs["ik"].e_trans and errs["hrt1"].e_rot < errs["ik"].e_rot
+
+
+def test_unreachable_waypoints_raise_with_indices(robot):
+    T = hand_like_reference(40, carry=(0.0, 1.4, 0.0))
+    with pytest.raises(NoSolutionFound) as ei:
+        plan(PlanRequest.build(T), "hrt1", fixed_base=True, robot=robot)
+    assert ei.value.status == "unreachable" and len(ei.value.details["unreachable"]) > 0
+
+
+def test_toppra_output_within_limits():
+    rng = np.random.default_rng(0)
+    Q = np.cumsum(rng.normal(0, 0.01, (120, 7)), axis=0)
+    v = np.full(7, 1.0)
+    tr = time_parameterize(Q, v)
+    rv, ra = tr.max_ratios()
+    assert rv <= 1.01 and ra <= 1.01
+    np.testing.assert_allclose(tr.q[0], Q[0], atol=1e-9)
+    np.testing.assert_allclose(tr.q[-1], Q[-1], atol=1e-9)
+    assert abs(tr.qd[0]).max() < 1e-6 and abs(tr.qd[-1]).max() < 1e-6
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros((0, 4, 4)), "empty"),
+    (np.eye(4)[None], "one-pose"),
+    (np.full((3, 4, 4), np.nan), "NaN"),
+    (np.tile(np.diag([2.0, 1, 1, 1]), (3, 1, 1)), "rigid"),
+    (np.zeros((3, 3, 3)), "shape"),
+])
+def test_bad_trajectories(bad, match):
+    with pytest.raises(InputError, match=match):
+        PlanRequest.build(bad)
+
+
+def test_bad_scene_and_start(robot):
+    T = hand_like_reference(10)
+    with pytest.raises(InputError, match="empty"):
+        PlanRequest.build(T, points_b=np.zeros((0, 3)))
+    with pytest.raises(InputError, match="points_b"):
+        PlanRequest.build(T, points_b=np.zeros((5, 2)))
+    with pytest.raises(InputError, match="q_start"):
+        PlanRequest.build(T, q_start=np.full(7, 3.0), lower=robot.lower, upper=robot.upper)
+    with pytest.raises(InputError, match="q_start"):
+        PlanRequest.build(T, q_start=np.zeros(6))
+
+
+def test_cli_round_trip_and_failure(tmp_path, capsys):
+    from server.cli import main
+
+    T = hand_like_reference(30)
+    ref = tmp_path / "ref.npz"
+    np.savez(ref, T_be=T, grasp_index=0, release_index=29)
+    out = tmp_path / "plan.json"
+    assert main(["plan", str(ref), "--out", str(out), "--fixed-base"]) == 0
+    d = json.loads(out.read_text())
+    for key in ("joint_names", "base", "q_waypoints", "kept_indices", "timed", "solver", "metrics"):
+        assert key in d
+    assert d["base"] == {"x": 0.0, "y": 0.0, "theta": 0.0}
+    assert len(d["q_waypoints"]) == len(d["kept_indices"]) + 1 and len(d["joint_names"]) == 7
+    assert d["metrics"]["e_trans"] <= 2e-3
+    far = tmp_path / "far.npz"
+    np.savez(far, T_be=hand_like_reference(30, carry=(0.0, 1.4, 0.0)))
+    out2 = tmp_path / "far.json"
+    assert main(["plan", str(far), "--out", str(out2), "--fixed-base"]) == 1
+    assert "out of reach" in capsys.readouterr().err and not out2.exists()
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, T_be=np.eye(4)[None])
+    assert main(["plan", str(bad), "--out", str(tmp_path / "x.json")]) == 1
