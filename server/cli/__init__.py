@@ -22,6 +22,7 @@ VERBS: dict[str, str] = {
     "check": "validate a demo folder and print what is wrong",
     "import_bag": "import a ROS 1 / ROS 2 bag into a demo folder",
     "robot": "the project's Fetch robot model (URDF, FK)",
+    "transfer": "hand -> Fetch gripper trajectory through UGCS (after understand)",
     "bench": "benchmarks (synth, ...) printing figures and JSON",
     "sim_robot": "run a simulated Fetch on the zenoh robot bridge",
     "plan": "plan a robot trajectory (refine, base, joints, TOPP-RA) for a reference",

@@ -1,0 +1,392 @@
+"""Synthetic tasks: their objects, how they are grasped, where they go, and their goal conditions.
+
+Object frames {o}: origin at the centre of the object's bottom face, z up when the object stands
+upright, x along the object's grasp axis where it has one (box: its width, the axis the fingers
+close along). All parts of an object are primitives placed by ``T_op`` in {o}.
+
+Goal conditions are scored predicates on the final pose of the manipulated object (obj1)
+relative to the secondary object (obj2), both given in the world frame (z up) so that
+"upright" and "resting on" are defined. For a single-object task (``move_box``) obj2 is the
+manipulated object's *initial* pose: the goal is a displacement relative to where it started.
+``goal_satisfied(goal, T_w_obj1, T_w_obj2) -> (ok, details)`` takes a goal (the task's
+:class:`Goal`, the ``goal`` dict stored in ``truth.json``, or a task name for the task's nominal
+goal); ``details`` holds every criterion with its value, tolerance and verdict, and a ``score``
+in [0, 1] (1 - the worst value/tolerance ratio, clipped).
+
+Tasks::
+
+    move_box         slide a box on the table by ~12-20 cm (lifted ~3 cm), turning it a little
+    box_on_plate     pick a box and place it on a plate
+    toy_in_bin       pick a toy and put it into a bin (resting on the bin's floor)
+    bottle_on_shelf  pick a bottle from the side and place it upright on a shelf board
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import make_T, rot_z, rotation_angle
+from .primitives import Primitive
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+# ----------------------------------------------------------------------------- objects
+
+@dataclasses.dataclass
+class Part:
+    kind: str
+    size: tuple[float, float, float]
+    T_op: np.ndarray
+
+
+@dataclasses.dataclass
+class SceneObject:
+    """An object instance: its parts in {o}, material, and the geometry the tasks need."""
+
+    name: str
+    kind: str  # box, plate, toy, bin, bottle, shelf
+    parts: list[Part]
+    material: str
+    dims: dict[str, float]  # kind-specific sizes [m] (also written to truth)
+    footprint: float  # [m] radius of a circle in the xy plane of {o} that contains it
+    height: float  # [m]
+    grasp_width: float = 0.0  # [m] distance between the faces the fingers touch
+    T_o_pinch: np.ndarray | None = None  # grasp (pinch) frame in {o}; x approach, y closing
+    support_z: float = 0.0  # [m] height in {o} of the surface things are put on / into
+    half_xy: tuple[float, float] = (0.0, 0.0)  # [m] half extents of the footprint rectangle in {o}
+
+    def primitives(self, T_wo: np.ndarray, dynamic: bool) -> list[Primitive]:
+        # each part samples its own region of the object's texture (no repeated patches)
+        return [Primitive(f"{self.name}.{k}", p.kind, np.array(p.size, float), T_wo @ p.T_op,
+                          self.material, self.name, dynamic, ((0.37 * k) % 1.0, (0.61 * k) % 1.0))
+                for k, p in enumerate(self.parts)]
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "kind": self.kind, "material": self.material,
+                "dims": {k: float(v) for k, v in self.dims.items()}, "footprint": self.footprint,
+                "height": self.height, "grasp_width": self.grasp_width, "support_z": self.support_z,
+                "half_xy": list(self.half_xy),
+                "T_o_pinch": None if self.T_o_pinch is None else self.T_o_pinch.tolist(),
+                "parts": [{"kind": p.kind, "size": list(map(float, p.size)), "T_op": p.T_op.tolist()}
+                          for p in self.parts]}
+
+
+def _t(x=0.0, y=0.0, z=0.0) -> np.ndarray:
+    return make_T(t=[x, y, z])
+
+
+def _top_pinch(z: float) -> np.ndarray:
+    """Pinch frame for a grasp from above: approach -z_o, closing +x_o, pinch at height z."""
+    # columns: x_pinch = -z_o, y_pinch = +x_o, z_pinch = x × y = -y_o
+    R = np.stack([-UP, np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])], 1)
+    return make_T(R, [0.0, 0.0, z])
+
+
+def _side_pinch(z: float) -> np.ndarray:
+    """Pinch frame for a grasp from the side: approach +x_o, closing -y_o (thumb up), at height z."""
+    R = np.stack([np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0]), -UP], 1)
+    return make_T(R, [0.0, 0.0, z])
+
+
+def make_box(rng: np.random.Generator, name: str = "box") -> SceneObject:
+    hx, hy, hz = rng.uniform(0.026, 0.033), rng.uniform(0.045, 0.062), rng.uniform(0.035, 0.048)
+    depth_in = min(0.022, 0.45 * hz)
+    return SceneObject(name, "box", [Part("box", (hx, hy, hz), _t(z=hz))], name,
+                       {"hx": hx, "hy": hy, "hz": hz}, float(np.hypot(hx, hy)), 2 * hz,
+                       grasp_width=2 * hx, T_o_pinch=_top_pinch(2 * hz - depth_in), support_z=2 * hz,
+                       half_xy=(hx, hy))
+
+
+def make_plate(rng: np.random.Generator, name: str = "plate") -> SceneObject:
+    r, hh = rng.uniform(0.10, 0.12), 0.007
+    return SceneObject(name, "plate", [Part("cylinder", (r, hh, 0.0), _t(z=hh))], name,
+                       {"radius": r, "half_height": hh}, r, 2 * hh, support_z=2 * hh, half_xy=(r, r))
+
+
+def make_toy(rng: np.random.Generator, name: str = "toy") -> SceneObject:
+    r, hl = rng.uniform(0.024, 0.028), rng.uniform(0.012, 0.02)
+    rh = 0.9 * r
+    zc = r + hl
+    parts = [Part("capsule", (r, hl, 0.0), _t(z=zc)), Part("sphere", (rh, 0.0, 0.0), _t(z=2 * zc + 0.6 * rh))]
+    height = 2 * zc + 1.6 * rh
+    return SceneObject(name, "toy", parts, name, {"body_radius": r, "body_half_length": hl, "head_radius": rh},
+                       r, height, grasp_width=2 * r, T_o_pinch=_top_pinch(zc), support_z=height,
+                       half_xy=(r, r))
+
+
+def make_bin(rng: np.random.Generator, name: str = "bin") -> SceneObject:
+    hx, hy = rng.uniform(0.12, 0.14), rng.uniform(0.10, 0.115)
+    t, tf, H = 0.008, 0.008, rng.uniform(0.075, 0.09)
+    parts = [Part("box", (hx + t, hy + t, tf / 2), _t(z=tf / 2))]
+    for s in (-1, 1):
+        parts.append(Part("box", (t / 2, hy + t, H / 2), _t(x=s * (hx + t / 2), z=H / 2)))
+        parts.append(Part("box", (hx, t / 2, H / 2), _t(y=s * (hy + t / 2), z=H / 2)))
+    return SceneObject(name, "bin", parts, name,
+                       {"inner_hx": hx, "inner_hy": hy, "wall": t, "floor": tf, "wall_height": H},
+                       float(np.hypot(hx + t, hy + t)), H, support_z=tf, half_xy=(hx + t, hy + t))
+
+
+def make_bottle(rng: np.random.Generator, name: str = "bottle") -> SceneObject:
+    r, hb = rng.uniform(0.028, 0.032), rng.uniform(0.075, 0.088)
+    rn, hn, rc, hc = 0.45 * r, 0.022, 0.5 * r, 0.008
+    parts = [Part("cylinder", (r, hb, 0.0), _t(z=hb)),
+             Part("cylinder", (rn, hn, 0.0), _t(z=2 * hb + hn)),
+             Part("cylinder", (rc, hc, 0.0), _t(z=2 * hb + 2 * hn + hc))]
+    height = 2 * hb + 2 * hn + 2 * hc
+    return SceneObject(name, "bottle", parts, name,
+                       {"radius": r, "body_half_height": hb, "neck_radius": rn, "height": height},
+                       r, height, grasp_width=2 * r, T_o_pinch=_side_pinch(1.15 * hb), support_z=height,
+                       half_xy=(r, r))
+
+
+def make_shelf(rng: np.random.Generator, name: str = "shelf") -> SceneObject:
+    bw, bd, t, Hs = rng.uniform(0.17, 0.20), rng.uniform(0.11, 0.13), 0.018, rng.uniform(0.12, 0.15)
+    hp = (Hs - t) / 2
+    parts = [Part("box", (bw, bd, t / 2), _t(z=Hs - t / 2)),
+             Part("box", (t / 2, bd, hp), _t(x=-(bw - t / 2), z=hp)),
+             Part("box", (t / 2, bd, hp), _t(x=bw - t / 2, z=hp)),
+             Part("box", (bw - t, t / 2, hp), _t(y=bd - t / 2, z=hp))]
+    return SceneObject(name, "shelf", parts, name,
+                       {"board_hx": bw, "board_hy": bd, "board_thickness": t, "height": Hs},
+                       float(np.hypot(bw, bd)), Hs, support_z=Hs, half_xy=(bw, bd))
+
+
+# ----------------------------------------------------------------------------- goals
+
+@dataclasses.dataclass(frozen=True)
+class Goal:
+    """A scored goal predicate (see the module docstring). ``params`` are metres / radians."""
+
+    kind: str  # "displacement" | "on_top" | "inside"
+    params: Mapping[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "params": {k: _jsonable(v) for k, v in self.params.items()}}
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> Goal:
+        if not isinstance(d, Mapping) or "kind" not in d or "params" not in d:
+            raise InputError(f"goal: expected {{'kind': ..., 'params': {{...}}}}, got {d!r}")
+        return Goal(str(d["kind"]), dict(d["params"]))
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def _tilt(T_w: np.ndarray) -> float:
+    return float(np.arccos(np.clip(T_w[:3, 2] @ UP, -1.0, 1.0)))
+
+
+def _crit(value: float, tol: float) -> dict[str, Any]:
+    return {"value": float(value), "tol": float(tol), "ok": bool(value <= tol)}
+
+
+def _evaluate(goal: Goal, T_w_obj1: np.ndarray, T_w_obj2: np.ndarray) -> tuple[bool, dict[str, Any]]:
+    p = goal.params
+    T1 = np.asarray(T_w_obj1, dtype=np.float64)
+    T2 = np.asarray(T_w_obj2, dtype=np.float64)
+    if T1.shape != (4, 4) or T2.shape != (4, 4):
+        raise InputError(f"goal_satisfied: poses must be 4x4, got {T1.shape} and {T2.shape}")
+    T_21 = np.linalg.inv(T2) @ T1  # obj1 in obj2's frame
+    pos = T_21[:3, 3]
+    crit: dict[str, dict[str, Any]] = {}
+    if goal.kind == "displacement":
+        target = np.asarray(p["T_ref_target"], dtype=np.float64)
+        err = np.linalg.inv(target) @ T_21
+        crit["position"] = _crit(np.linalg.norm(err[:3, 3]), p["pos_tol"])
+        crit["rotation"] = _crit(rotation_angle(err[:3, :3]), p["rot_tol"])
+        crit["tilt"] = _crit(_tilt(T1), p["tilt_tol"])
+    elif goal.kind == "on_top":
+        if p["region"] == "disc":
+            crit["centre_xy"] = _crit(np.hypot(pos[0], pos[1]), p["radius"])
+        else:
+            crit["x"] = _crit(abs(pos[0]), p["hx"])
+            crit["y"] = _crit(abs(pos[1]), p["hy"])
+        dz = pos[2] - p["support_z"]
+        crit["rest_height"] = _crit(abs(dz - 0.5 * (p["z_max"] + p["z_min"])), 0.5 * (p["z_max"] - p["z_min"]))
+        crit["tilt"] = _crit(_tilt(T1), p["tilt_tol"])
+    elif goal.kind == "inside":
+        crit["x"] = _crit(abs(pos[0]), p["hx"])
+        crit["y"] = _crit(abs(pos[1]), p["hy"])
+        dz = pos[2] - p["support_z"]
+        crit["rest_height"] = _crit(abs(dz - 0.5 * (p["z_max"] + p["z_min"])), 0.5 * (p["z_max"] - p["z_min"]))
+        crit["tilt"] = _crit(_tilt(T1), p["tilt_tol"])
+    else:
+        raise InputError(f"goal: unknown kind {goal.kind!r} (displacement, on_top, inside)")
+    worst = max(c["value"] / max(c["tol"], 1e-12) for c in crit.values())
+    ok = all(c["ok"] for c in crit.values())
+    return ok, {"kind": goal.kind, "criteria": crit, "score": float(np.clip(1.0 - worst, 0.0, 1.0)),
+                "ok": ok, "T_obj2_obj1": T_21.tolist()}
+
+
+def goal_satisfied(task, T_w_obj1, T_w_obj2) -> tuple[bool, dict[str, Any]]:
+    """Is the goal met with obj1 at ``T_w_obj1`` and obj2 (or the start pose) at ``T_w_obj2``?
+
+    ``task``: a task name (its nominal goal), a :class:`Goal`, or a goal dict from truth.json.
+    """
+    if isinstance(task, Goal):
+        goal = task
+    elif isinstance(task, Mapping):
+        goal = Goal.from_dict(task.get("goal", task))
+    elif isinstance(task, str):
+        goal = get_task(task).nominal_goal()
+    else:
+        raise InputError(f"goal_satisfied: task must be a name, a Goal or a goal dict, got {type(task).__name__}")
+    return _evaluate(goal, T_w_obj1, T_w_obj2)
+
+
+# ----------------------------------------------------------------------------- tasks
+
+@dataclasses.dataclass
+class TaskInstance:
+    """One sampled instance of a task (the scene planner places and moves it)."""
+
+    task: str
+    manipulated: SceneObject
+    secondary: SceneObject | None
+    T_b_o1_demo: np.ndarray  # initial pose of obj1 in the demo robot's base frame (on the table)
+    T_b_o2_demo: np.ndarray | None
+    T_o2_o1_goal: np.ndarray  # where obj1 ends up, in obj2's frame (or in obj1's start frame)
+    goal: Goal
+    lift: float  # [m] carry clearance above the start / target
+    grasp_tilt: float  # [rad] tilt of the approach about the closing axis
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    description: str
+    manipulated: str
+    secondary: str | None
+    grasp: str  # "top" | "side"
+
+    def nominal_goal(self) -> Goal:
+        rng = np.random.default_rng(0)
+        return self.sample(rng).goal
+
+    def sample(self, rng: np.random.Generator) -> TaskInstance:
+        return _SAMPLERS[self.name](self, rng)
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "description": self.description, "manipulated": self.manipulated,
+                "secondary": self.secondary, "grasp": self.grasp}
+
+
+def _planar_b(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
+    return make_T(rot_z(yaw), [x, y, z])
+
+
+def _sample_move_box(spec: TaskSpec, rng) -> TaskInstance:
+    box = make_box(rng)
+    yaw = rng.uniform(np.deg2rad(25), np.deg2rad(55))
+    T_b_o1 = _planar_b(rng.uniform(0.62, 0.70), rng.uniform(-0.16, -0.08), yaw)
+    d = rng.uniform(0.12, 0.20)
+    ang = rng.uniform(np.deg2rad(70), np.deg2rad(110))  # mostly to the robot's left
+    dyaw = rng.uniform(-np.deg2rad(25), np.deg2rad(25))
+    # the target in the start frame of the box (a turn about the vertical keeps it upright)
+    T_b_final = make_T(rot_z(yaw + dyaw), T_b_o1[:3, 3] + [d * np.cos(ang), d * np.sin(ang), 0.0])
+    T_ref_target = np.linalg.inv(T_b_o1) @ T_b_final
+    goal = Goal("displacement", {"T_ref_target": T_ref_target, "pos_tol": 0.03,
+                                 "rot_tol": np.deg2rad(15), "tilt_tol": np.deg2rad(10)})
+    return TaskInstance(spec.name, box, None, T_b_o1, None, T_ref_target, goal, 0.03,
+                        rng.uniform(0.0, np.deg2rad(15)))
+
+
+def _extent_y(obj: SceneObject, yaw: float) -> float:
+    """Half extent along the robot's y axis of obj's footprint rectangle turned by yaw."""
+    hx, hy = obj.half_xy
+    return abs(hx * np.sin(yaw)) + abs(hy * np.cos(yaw))
+
+
+def _place_pair(rng, o1: SceneObject, o2: SceneObject, yaw1: float, yaw2: float, x1=(0.60, 0.68),
+                x2=(0.64, 0.72), y1=(-0.20, -0.08), gap=(0.05, 0.10)) -> tuple[np.ndarray, np.ndarray]:
+    """obj1 on the robot's right, obj2 to its left with a free gap between their footprints."""
+    y_1 = rng.uniform(*y1)
+    y_2 = y_1 + _extent_y(o1, yaw1) + _extent_y(o2, yaw2) + rng.uniform(*gap)
+    return _planar_b(rng.uniform(*x1), y_1, yaw1), _planar_b(rng.uniform(*x2), y_2, yaw2)
+
+
+def _sample_dual(spec: TaskSpec, rng, make1, make2) -> tuple:
+    o1, o2 = make1(rng), make2(rng)
+    yaw1 = rng.uniform(np.deg2rad(25), np.deg2rad(55))
+    yaw2 = rng.uniform(-np.deg2rad(20), np.deg2rad(20))
+    T_b_o1, T_b_o2 = _place_pair(rng, o1, o2, yaw1, yaw2)
+    return o1, o2, T_b_o1, T_b_o2
+
+
+def _final_in_o2(T_b_o1, T_b_o2, support_z, dxy, dyaw) -> np.ndarray:
+    """obj1 resting at ``support_z`` on obj2, offset dxy (in obj2's frame), turned by dyaw from its start."""
+    yaw1 = np.arctan2(T_b_o1[1, 0], T_b_o1[0, 0])
+    yaw2 = np.arctan2(T_b_o2[1, 0], T_b_o2[0, 0])
+    return make_T(rot_z(yaw1 + dyaw - yaw2), [dxy[0], dxy[1], support_z])
+
+
+def _sample_box_on_plate(spec: TaskSpec, rng) -> TaskInstance:
+    box, plate, T1, T2 = _sample_dual(spec, rng, make_box, make_plate)
+    off = rng.uniform(-0.015, 0.015, 2)
+    T_goal = _final_in_o2(T1, T2, plate.support_z, off, rng.uniform(-np.deg2rad(20), np.deg2rad(20)))
+    goal = Goal("on_top", {"region": "disc", "radius": plate.dims["radius"] - 0.04,
+                           "support_z": plate.support_z, "z_min": -0.01, "z_max": 0.02,
+                           "tilt_tol": np.deg2rad(15)})
+    return TaskInstance(spec.name, box, plate, T1, T2, T_goal, goal, 0.06, rng.uniform(0.0, np.deg2rad(15)))
+
+
+def _sample_toy_in_bin(spec: TaskSpec, rng) -> TaskInstance:
+    toy, bin_, T1, T2 = _sample_dual(spec, rng, make_toy, make_bin)
+    off = rng.uniform(-0.015, 0.015, 2)
+    T_goal = _final_in_o2(T1, T2, bin_.support_z, off, rng.uniform(-np.deg2rad(20), np.deg2rad(20)))
+    goal = Goal("inside", {"hx": bin_.dims["inner_hx"] - 0.02, "hy": bin_.dims["inner_hy"] - 0.02,
+                           "support_z": bin_.support_z, "z_min": -0.01, "z_max": 0.03,
+                           "tilt_tol": np.deg2rad(30)})
+    return TaskInstance(spec.name, toy, bin_, T1, T2, T_goal, goal, bin_.height + 0.03,
+                        rng.uniform(0.0, np.deg2rad(10)))
+
+
+def _sample_bottle_on_shelf(spec: TaskSpec, rng) -> TaskInstance:
+    bottle, shelf = make_bottle(rng), make_shelf(rng)
+    # the bottle's x axis is its approach direction: forward-left from the robot (the
+    # demonstrator, at the robot's right, reaches in from the right); both objects a little
+    # further away than in the other tasks (a side grasp pulls the wrist towards the body);
+    # the shelf's open front (-y) faces the robot
+    yaw1 = rng.uniform(np.deg2rad(35), np.deg2rad(55))
+    yaw2 = -np.pi / 2 + rng.uniform(-np.deg2rad(15), np.deg2rad(15))
+    T1, T2 = _place_pair(rng, bottle, shelf, yaw1, yaw2, x1=(0.66, 0.74), x2=(0.69, 0.77),
+                         y1=(-0.12, -0.04), gap=(0.04, 0.07))
+    off = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.0)])
+    T_goal = _final_in_o2(T1, T2, shelf.support_z, off, rng.uniform(-np.deg2rad(10), np.deg2rad(10)))
+    goal = Goal("on_top", {"region": "rect", "hx": shelf.dims["board_hx"] - 0.03,
+                           "hy": shelf.dims["board_hy"] - 0.03, "support_z": shelf.support_z,
+                           "z_min": -0.01, "z_max": 0.02, "tilt_tol": np.deg2rad(10)})
+    return TaskInstance(spec.name, bottle, shelf, T1, T2, T_goal, goal, shelf.height + 0.03, 0.0)
+
+
+_SAMPLERS = {
+    "move_box": _sample_move_box,
+    "box_on_plate": _sample_box_on_plate,
+    "toy_in_bin": _sample_toy_in_bin,
+    "bottle_on_shelf": _sample_bottle_on_shelf,
+}
+
+TASKS: dict[str, TaskSpec] = {
+    "move_box": TaskSpec("move_box", "slide a box across the table (single object)", "box", None, "top"),
+    "box_on_plate": TaskSpec("box_on_plate", "pick a box and place it on a plate", "box", "plate", "top"),
+    "toy_in_bin": TaskSpec("toy_in_bin", "pick a toy and put it in a bin", "toy", "bin", "top"),
+    "bottle_on_shelf": TaskSpec("bottle_on_shelf", "pick a bottle and place it on a shelf", "bottle",
+                                "shelf", "side"),
+}
+
+
+def get_task(name: str) -> TaskSpec:
+    if name not in TASKS:
+        raise InputError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
+    return TASKS[name]
