@@ -202,3 +202,58 @@ def test_cli_round_trip_and_failure(tmp_path, capsys):
     bad = tmp_path / "bad.npz"
     np.savez(bad, T_be=np.eye(4)[None])
     assert main(["plan", str(bad), "--out", str(tmp_path / "x.json")]) == 1
+
+
+def _stage1_inputs(robot):
+    from pipeline.planning.costs import standoff_pose
+
+    T = planar_T(0.6, 0.3, 0.4)[None] @ hand_like_reference(100)
+    ref = refine_reference(T, 0, 99)
+    return np.concatenate([standoff_pose(ref.T_be[0], 0.2)[None], ref.T_be])
+
+
+def test_stage1_does_not_depend_on_the_start(robot):
+    """A single start from very different base guesses reaches a solution of the same cost
+    (and the default multi-start run the same), with every sample reached."""
+    from pipeline.planning import Stage1Config
+    from pipeline.planning.stage1 import solve_stage1
+
+    T_s1 = _stage1_inputs(robot)
+    q0 = robot.neutral_arm()
+    default = solve_stage1(robot.kin, robot.goal, T_s1, q0, robot.lower, robot.upper)
+    one = Stage1Config(n_starts=1)
+    costs = [default.stats.cost]
+    for guess in ([0.0, 0.0, 0.0], [1.2, -0.6, -1.0], [0.2, 0.9, 1.5], [0.8, 0.4, 0.45]):
+        r = solve_stage1(robot.kin, robot.goal, T_s1, q0, robot.lower, robot.upper, one,
+                         initial_bases=[guess])
+        assert r.starts == 1
+        assert np.max(r.trans_err) < 2e-3 and np.max(r.rot_err) < 0.02
+        costs.append(r.stats.cost)
+    costs = np.array(costs)
+    assert costs.max() <= costs.min() * 1.05, costs
+
+
+def test_self_collision_broad_phase_is_exact(robot):
+    """The link-bounding-sphere broad phase returns exactly the narrow-phase pair set."""
+    s = robot.spheres
+    Q = np.random.default_rng(3).uniform(robot.lower * 0.8, robot.upper * 0.8, (60, 7))
+    G, _, _ = robot.kin.joint_frames(Q)
+    C = s.centers(G)
+    Gk = G[:, s.depth]
+    np.testing.assert_allclose(C, np.einsum("bsij,sj->bsi", Gk[..., :3, :3], s.c0) + Gk[..., :3, 3], atol=1e-12)
+    Ca = s._all_centers(C)
+    dist = np.linalg.norm(Ca[:, s.lp_I] - Ca[:, s.lp_J], axis=-1) - s._rb[s.lp_I] - s._rb[s.lp_J]
+    for margin in (0.02, 0.1):
+        b, i, j, _, _, _ = s.self_pairs(C, margin)
+        bb, pp = np.nonzero(dist < margin)
+        assert set(zip(b.tolist(), i.tolist(), j.tolist())) == set(zip(bb.tolist(), s.lp_I[pp].tolist(), s.lp_J[pp].tolist()))
+
+
+def test_batched_ik_reaches_fk_targets(robot):
+    from pipeline.planning.stage1 import ik_batch
+
+    rng = np.random.default_rng(4)
+    Q = rng.uniform(robot.lower * 0.6, robot.upper * 0.6, (30, 7))
+    Qs, c = ik_batch(robot.kin, robot.goal, robot.kin.fk(Q), Q + rng.normal(0, 0.05, Q.shape),
+                     robot.lower, robot.upper, iters=30)
+    assert np.all(c < robot.goal.m * 1e-8)

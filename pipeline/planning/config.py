@@ -73,13 +73,13 @@ class Stage1Config:
     lambda_goal: float = 1.0  # [cost] / [m²] paper λ_goal on Σ c_goal
     n_samples: int = 20  # [poses] N reference poses sampled uniformly along the trajectory
     max_iterations: int = 100  # [-] paper: 100 solver iterations
-    n_starts: int = 4  # [-] ours: starts tried (best cost kept); robust to a bad start
+    n_starts: int = 6  # [-] ours: starts screened (batched IK), the cheapest continued; see stage1
     base_radius: float = 0.30  # [m] ours: Fetch footprint radius for the clearance term
     base_clearance: float = 0.05  # [m] ours: extra margin around the footprint
     lambda_footprint: float = 10.0  # [cost] / [m²] ours: footprint-vs-scene hinge weight
     bounds_margin: float = 1.0  # [m] ours: x_min, x_max = scene cloud xy extent ± this
     floor_z: float = 0.05  # [m] points below this height are floor, ignored by the footprint
-    tol: float = 1e-4  # [-] relative cost decrease of an accepted step that stops the solver
+    tol: float = 1e-3  # [-] relative decrease (actual and GN-predicted) that stops the solver
 
     def __post_init__(self):
         for n in ("lambda_effort", "lambda_goal", "base_radius", "bounds_margin"):

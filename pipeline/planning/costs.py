@@ -47,7 +47,7 @@ from .config import GripperPointsConfig
 
 # ---------------------------------------------------------------- gripper points
 
-def sample_gripper_points(cfg: GripperPointsConfig = GripperPointsConfig()) -> np.ndarray:
+def sample_gripper_points(cfg: GripperPointsConfig | None = None) -> np.ndarray:
     """m points (m, 3) on a simplified Fetch gripper surface, in gripper_link coordinates.
 
     The shape (ours, from the Fetch gripper's published dimensions): a palm box behind the
@@ -55,6 +55,7 @@ def sample_gripper_points(cfg: GripperPointsConfig = GripperPointsConfig()) -> n
     (x ∈ [−0.03, 0.03], z ∈ [−0.015, 0.015]) at y = ±opening/2. Points are drawn uniformly on
     the box surfaces, area-weighted, with a fixed seed, so the cost is deterministic.
     """
+    cfg = cfg or GripperPointsConfig()
     return _sample_points_cached(cfg.m, cfg.seed, cfg.opening).copy()
 
 
@@ -145,8 +146,13 @@ class GoalModel:
 
 
 def _skew_mul(a: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """[a]x @ M for a (B, 3) and M (B, 3, n)."""
-    return np.cross(a[:, :, None], M, axis=1)
+    """[a]x @ M for a (B, 3) and M (B, 3, n) (np.cross along axis 1, without its axis shuffling)."""
+    out = np.empty(M.shape)
+    a0, a1, a2 = a[:, 0, None], a[:, 1, None], a[:, 2, None]
+    out[:, 0] = a1 * M[:, 2] - a2 * M[:, 1]
+    out[:, 1] = a2 * M[:, 0] - a0 * M[:, 2]
+    out[:, 2] = a0 * M[:, 1] - a1 * M[:, 0]
+    return out
 
 
 def c_goal_points(T: np.ndarray, T_ref: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -33,12 +33,27 @@ from ..geometry import so3_log
 _PROBE = 0.5  # [rad] joint offset used to read a screw axis from the model's FK
 
 
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
 def _rodrigues(w: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """Batched rotation matrices exp([w] θ) for a unit axis w (3,) and angles θ (B,)."""
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    K = _skew(w)
     s = np.sin(theta)[:, None, None]
     c = np.cos(theta)[:, None, None]
     return np.eye(3) + s * K + (1.0 - c) * (K @ K)
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b over the last axis (length 3), broadcasting; np.cross without its axis shuffling."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
 
 
 @dataclass(frozen=True)
@@ -53,6 +68,14 @@ class ArmKinematics:
     points: np.ndarray
     M: np.ndarray
     torso: float
+
+    def __post_init__(self):
+        K = np.array([_skew(w) for w in self.axes])
+        # exp([w] q) = I + sin q K + (1 - cos q) K²; t = o - R o = -(sin q K o + (1 - cos q) K² o)
+        object.__setattr__(self, "_K", K)
+        object.__setattr__(self, "_K2", K @ K)
+        object.__setattr__(self, "_Ko", np.einsum("jab,jb->ja", K, self.points))
+        object.__setattr__(self, "_K2o", np.einsum("jab,jb->ja", K @ K, self.points))
 
     @property
     def n(self) -> int:
@@ -97,20 +120,23 @@ class ArmKinematics:
         Q = np.atleast_2d(np.asarray(Q, dtype=np.float64))
         B, n = Q.shape
         G = np.empty((B, n + 1, 4, 4))
-        G[:, 0] = np.eye(4)
+        G[:, :, 3, :3] = 0.0
+        G[:, :, 3, 3] = 1.0
+        G[:, 0, :3, :3] = np.eye(3)
+        G[:, 0, :3, 3] = 0.0
         W = np.empty((B, n, 3))
         O = np.empty((B, n, 3))
+        S, C = np.sin(Q), 1.0 - np.cos(Q)
         for j in range(n):
-            Rj = _rodrigues(self.axes[j], Q[:, j])
-            Ej = np.zeros((B, 4, 4))
-            Ej[:, :3, :3] = Rj
-            Ej[:, :3, 3] = self.points[j] - Rj @ self.points[j]
-            Ej[:, 3, 3] = 1.0
-            Gprev = G[:, j]
+            s, c = S[:, j, None], C[:, j, None]
+            Rj = np.eye(3) + s[:, :, None] * self._K[j] + c[:, :, None] * self._K2[j]
+            tj = -(s * self._Ko[j] + c * self._K2o[j])  # o - R o
+            Rp, tp = G[:, j, :3, :3], G[:, j, :3, 3]
             # axis j is moved by joints 1..j-1 only
-            W[:, j] = Gprev[:, :3, :3] @ self.axes[j]
-            O[:, j] = Gprev[:, :3, :3] @ self.points[j] + Gprev[:, :3, 3]
-            G[:, j + 1] = Gprev @ Ej
+            W[:, j] = Rp @ self.axes[j]
+            O[:, j] = Rp @ self.points[j] + tp
+            G[:, j + 1, :3, :3] = Rp @ Rj
+            G[:, j + 1, :3, 3] = (Rp @ tj[:, :, None])[:, :, 0] + tp
         return G, W, O
 
     def fk(self, Q: np.ndarray) -> np.ndarray:
@@ -123,7 +149,7 @@ class ArmKinematics:
         G, W, O = self.joint_frames(Q)
         T = G[:, -1] @ self.M
         p = T[:, None, :3, 3]
-        Jv = np.cross(W, p - O)  # (B, n, 3)
+        Jv = cross3(W, p - O)  # (B, n, 3)
         J = np.concatenate([np.swapaxes(Jv, 1, 2), np.swapaxes(W, 1, 2)], axis=1)
         return T, J
 
@@ -140,7 +166,7 @@ class ArmKinematics:
         c = np.einsum("bsij,sj->bsi", Gk[..., :3, :3], c0) + Gk[..., :3, 3]
         # column j is active for points with link > j
         r = c[:, :, None, :] - O[:, None, :, :]  # (B, S, n, 3)
-        Jc = np.cross(np.broadcast_to(W[:, None], r.shape), r)  # (B, S, n, 3)
+        Jc = cross3(W[:, None], r)  # (B, S, n, 3)
         mask = (np.arange(n)[None, :] < link[:, None]).astype(np.float64)  # (S, n)
         Jc = Jc * mask[None, :, :, None]
         return c, np.swapaxes(Jc, 2, 3)

@@ -112,9 +112,10 @@ def build_field(points_x, T_grasp_x, cfg: PlanConfig) -> PointCloudField | None:
 
 
 def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
-         config: PlanConfig = PlanConfig(), robot: PlanningRobot | None = None,
+         config: PlanConfig | None = None, robot: PlanningRobot | None = None,
          raise_on_failure: bool = True) -> Plan:
     """Plan a trajectory for ``request``; raises NoSolutionFound when there is no plan."""
+    config = config or PlanConfig()
     if method not in METHODS:
         raise InputError(f"method must be one of {sorted(METHODS)}, got {method!r}")
     robot = robot or planning_robot(round(request.torso_lift, 6), config.gripper.m, config.gripper.seed,

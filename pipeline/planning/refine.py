@@ -76,8 +76,9 @@ def _deviations(T: np.ndarray, kept: np.ndarray, window: int) -> tuple[np.ndarra
 
 
 def refine_reference(T_be, grasp_index: int | None = None, release_index: int | None = None,
-                     cfg: RefineConfig = RefineConfig()) -> RefineResult:
+                     cfg: RefineConfig | None = None) -> RefineResult:
     """Drop outliers and near-duplicates (rules in the module docstring); optionally smooth."""
+    cfg = cfg or RefineConfig()
     T = check_rigid(T_be, "T_be")
     if T.ndim != 3 or len(T) < 2:
         raise InputError(f"T_be: need a trajectory of at least 2 poses (T, 4, 4), got shape {T.shape}")

@@ -3,11 +3,12 @@
 With the torso held fixed, the body spheres (base, torso, head) are static in {b} and every arm
 sphere is attached to the link after some arm joint k: its centre at configuration q is
 ``G_k(q) c(0)`` (see :mod:`.kinematics`). Self-collision is evaluated per checked link pair
-(:data:`pipeline.robot.collision.SELF_COLLISION_PAIRS`) as the deepest sphere-pair hinge of that
-checked sphere pair. Arm links checked against every body link use a k-d tree over the body
-spheres (the k nearest centres, which hold every pair close enough to count); the rest (the
-shoulder links, checked against some body links only, and the arm-arm pairs) are listed
-sphere pair by sphere pair and evaluated in one vectorised pass.
+(:data:`pipeline.robot.collision.SELF_COLLISION_PAIRS`), sphere pair by sphere pair. A broad
+phase runs first: every link gets a bounding sphere of its collision spheres (rigid with the
+link, so it stays a bound at every configuration), and only the checked link pairs whose
+bounding spheres come within the margin at a node are expanded into their sphere pairs. The
+result is exactly the set of sphere pairs the narrow phase would keep, found without testing
+the ~1000 sphere pairs at every node.
 """
 from __future__ import annotations
 
@@ -37,7 +38,55 @@ class RobotSpheres:
     kd_arm: np.ndarray  # arm spheres checked against all body spheres through the k-d tree
     pair_I: np.ndarray  # (P,) explicit pairs: arm sphere index
     pair_J: np.ndarray  # (P,) partner: arm sphere index, or S + body sphere index
-    body_tree: object = None  # cKDTree over body_c
+    body_tree: object = None  # unused (kept for callers that read it)
+    link_members: tuple = ()  # per link of ``links``: combined sphere indices (arm < S <= body)
+    lp_a: np.ndarray | None = None  # (Lp,) checked link pairs: link index a (an arm link)
+    lp_b: np.ndarray | None = None  # (Lp,) partner link index
+    lp_off: np.ndarray | None = None  # (Lp+1,) CSR offsets into lp_I / lp_J
+    lp_I: np.ndarray | None = None  # sphere pairs of the link pairs: arm sphere index
+    lp_J: np.ndarray | None = None  # partner: arm index or S + body index
+
+    def __post_init__(self):
+        if self.lp_a is None:
+            return
+        S = self.n_arm
+        rb = np.concatenate([self.radius, self.body_r])
+        allc0 = np.concatenate([self.c0, self.body_c])
+        nL = len(self.links)
+        centre = np.zeros((nL, 3))
+        R = np.zeros(nL)
+        avg = np.zeros((nL, S))  # link centre = mean of its arm sphere centres (rigid motion)
+        for k, mem in enumerate(self.link_members):
+            if len(mem) == 0:
+                continue
+            centre[k] = allc0[mem].mean(0)
+            R[k] = float(np.max(np.linalg.norm(allc0[mem] - centre[k], axis=1) + rb[mem]))
+            if mem[0] < S:
+                avg[k, mem] = 1.0 / len(mem)
+        object.__setattr__(self, "_rb", rb)
+        object.__setattr__(self, "_link_c0", centre)
+        object.__setattr__(self, "_link_R", R)
+        object.__setattr__(self, "_link_avg", avg)
+        object.__setattr__(self, "_link_is_arm", np.array([len(m) > 0 and m[0] < S for m in self.link_members]))
+        object.__setattr__(self, "_lp_count", np.diff(self.lp_off))
+        groups = [(int(d), np.flatnonzero(self.depth == d)) for d in np.unique(self.depth)]
+        object.__setattr__(self, "_depth_groups", groups)
+
+    def centers(self, G: np.ndarray) -> np.ndarray:
+        """Arm sphere centres (B, S, 3) from the cumulative transforms G (B, n+1, 4, 4)."""
+        C = np.empty((G.shape[0], self.n_arm, 3))
+        for d, idx in self._depth_groups:
+            Gd = G[:, d]
+            C[:, idx] = np.swapaxes(Gd[:, :3, :3] @ self.c0[idx].T, 1, 2) + Gd[:, None, :3, 3]
+        return C
+
+    def _all_centers(self, C: np.ndarray) -> np.ndarray:
+        """(B, S + Sb, 3): arm sphere centres then the static body ones."""
+        B = C.shape[0]
+        out = np.empty((B, self.n_arm + len(self.body_r), 3))
+        out[:, :self.n_arm] = C
+        out[:, self.n_arm:] = self.body_c
+        return out
 
     @property
     def n_arm(self) -> int:
@@ -84,68 +133,61 @@ class RobotSpheres:
         arm_names = [n for n in names if n in ARM_LINK_DEPTH]
         kd_arm = np.array([i for i, n in enumerate(arm_names) if n in full_body], dtype=np.int64)
         body_c = centers[~arm]
+        members = tuple(np.sort(pos[np.flatnonzero(link_idx == k)]).astype(np.int64) for k in range(len(links)))
+        lp_a, lp_b, off, LI, LJ = [], [], [0], [], []
+        for a, b in rc.SELF_COLLISION_PAIRS:
+            ka, kb = links.index(a), links.index(b)
+            if len(members[ka]) == 0 or len(members[kb]) == 0:
+                continue
+            gi, gj = np.meshgrid(members[ka], members[kb], indexing="ij")
+            lp_a.append(ka)
+            lp_b.append(kb)
+            LI.append(gi.ravel())
+            LJ.append(gj.ravel())
+            off.append(off[-1] + gi.size)
         return cls(c0=centers[arm], radius=radii[arm], depth=depth[arm],
                    link_of=np.concatenate([link_idx[arm], link_idx[~arm]]),
                    body_c=body_c, body_r=radii[~arm], links=links, kd_arm=kd_arm,
                    pair_I=np.concatenate(I).astype(np.int64), pair_J=np.concatenate(J).astype(np.int64),
-                   body_tree=cKDTree(body_c))
+                   body_tree=cKDTree(body_c), link_members=members,
+                   lp_a=np.array(lp_a, np.int64), lp_b=np.array(lp_b, np.int64),
+                   lp_off=np.array(off, np.int64), lp_I=np.concatenate(LI).astype(np.int64),
+                   lp_J=np.concatenate(LJ).astype(np.int64))
 
     def self_pairs(self, C: np.ndarray, margin: float, k: int = 8):
         """Checked sphere pairs within reach at every node of C (B, S, 3).
 
         Returns node b, arm sphere i, partner j (arm index, or S + body index), the hinge
-        h = r_i + r_j + margin − ‖c_i − c_j‖ (all listed pairs, h may be ≤ 0), the unit vector
-        u from partner to sphere, and the signed distances ‖c_i − c_j‖ − r_i − r_j.
+        h = r_i + r_j + margin − ‖c_i − c_j‖, the unit vector u from partner to sphere, and the
+        signed distances ‖c_i − c_j‖ − r_i − r_j, for every checked pair with a signed distance
+        below ``margin`` (a few farther ones may be listed too, with h ≤ 0). ``k`` is unused.
         """
-        S = self.n_arm
-        rb = np.concatenate([self.radius, self.body_r])
-        # k-d tree part
-        q = C[:, self.kd_arm].reshape(-1, 3)
-        ub = float(self.radius.max() + self.body_r.max() + margin)
-        kk = min(k, len(self.body_r))
-        dd, jj = self.body_tree.query(q, k=kk, distance_upper_bound=ub)
-        dd, jj = dd.reshape(len(q), kk), jj.reshape(len(q), kk)
-        rows, cols = np.nonzero(np.isfinite(dd))
-        b1 = rows // len(self.kd_arm)
-        i1 = self.kd_arm[rows % len(self.kd_arm)]
-        j1 = S + jj[rows, cols]
-        ci = C[b1, i1]
-        diff1 = ci - self.body_c[j1 - S]
-        # explicit pairs, evaluated on (B, P) arrays
-        Pa = self.pair_J < S
-        parts_b, parts_i, parts_j, parts_diff = [b1], [i1], [j1], [diff1]
-        for sel in (Pa, ~Pa):
-            I, J = self.pair_I[sel], self.pair_J[sel]
-            if len(I) == 0:
-                continue
-            other = C[:, J] if sel is Pa else self.body_c[J - S][None]
-            diff = C[:, I] - other  # (B, P, 3)
-            dist = np.sqrt(np.einsum("bpk,bpk->bp", diff, diff))
-            near = dist < self.radius[I][None] + rb[J][None] + margin + 1e-9
-            bb, pp = np.nonzero(near)
-            parts_b.append(bb)
-            parts_i.append(I[pp])
-            parts_j.append(J[pp])
-            parts_diff.append(diff[bb, pp])
-        b = np.concatenate(parts_b)
-        i = np.concatenate(parts_i)
-        j = np.concatenate(parts_j)
-        diff = np.concatenate(parts_diff)
-        dist = np.linalg.norm(diff, axis=1)
-        sd = dist - self.radius[i] - rb[j]
-        u = diff / np.maximum(dist, 1e-12)[:, None]
-        return b, i, j, margin - sd, u, sd
+        # broad phase: link bounding spheres
+        Lc = np.einsum("ls,bsk->blk", self._link_avg, C)  # arm links (rows of body links are 0)
+        Lc[:, ~self._link_is_arm] = self._link_c0[~self._link_is_arm]
+        d = Lc[:, self.lp_a] - Lc[:, self.lp_b]  # (B, Lp, 3)
+        reach = self._link_R[self.lp_a] + self._link_R[self.lp_b] + margin
+        near = np.einsum("bpk,bpk->bp", d, d) < (reach * reach)[None]
+        bb, pp = np.nonzero(near)
+        cnt = self._lp_count[pp]
+        total = int(cnt.sum())
+        if total == 0:
+            e = np.zeros(0, np.int64)
+            return e, e, e, np.zeros(0), np.zeros((0, 3)), np.zeros(0)
+        start = np.repeat(self.lp_off[pp] - np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt)
+        sp = start + np.arange(total)
+        b = np.repeat(bb, cnt)
+        i, j = self.lp_I[sp], self.lp_J[sp]
+        b, i, j, h, u, sd = self.pair_terms(C, b, i, j, margin)
+        keep = sd < margin
+        return b[keep], i[keep], j[keep], h[keep], u[keep], sd[keep]
 
     def pair_terms(self, C: np.ndarray, b, i, j, margin: float):
         """Same outputs as :meth:`self_pairs` for a given candidate list (b, i, j)."""
-        S = self.n_arm
-        rb = np.concatenate([self.radius, self.body_r])
-        body = j >= S
-        cj = np.empty((len(b), 3))
-        cj[body] = self.body_c[j[body] - S]
-        cj[~body] = C[b[~body], j[~body]]
-        diff = C[b, i] - cj
-        dist = np.linalg.norm(diff, axis=1)
-        sd = dist - self.radius[i] - rb[j]
+        Ca = self._all_centers(C).reshape(-1, 3)
+        stride = self.n_arm + len(self.body_r)
+        diff = Ca[b * stride + i] - Ca[b * stride + j]
+        dist = np.sqrt(np.einsum("ki,ki->k", diff, diff))
+        sd = dist - self._rb[i] - self._rb[j]
         u = diff / np.maximum(dist, 1e-12)[:, None]
         return b, i, j, margin - sd, u, sd

@@ -15,13 +15,28 @@ base frame {b}, and the new base {x} at T_bx = planar(x, y, θ):
 the base footprint's clearance to the scene's non-floor points (a circle of ``base_radius``),
 so the chosen base is not inside the table.
 
-Solver (ours): Levenberg–Marquardt on the residuals (dense normal equations, 3 + 7N unknowns),
-bounds by projection, from several starts (the current pose, and poses facing the samples'
-centroid at a comfortable reach), keeping the lowest cost. The arm configurations of each start
-come from damped least-squares IK of the samples, seeded in turn.
+Solver (ours), built so that the answer does not depend on the start and costs a few tens of
+milliseconds:
+
+1. **Starts.** The caller's guesses (default: the current pose, x = 0) and analytic placements
+   that need no search: the base set back ``REACH`` (a comfortable Fetch reach) from the
+   samples' centroid, facing it, for the heading from the current base to the centroid, the
+   mean approach direction of the samples, and the first heading ±0.6 rad.
+2. **Screening.** The arm configurations of every start come from one *batched*
+   damped-least-squares IK of all samples of all starts at once (S·N independent 7-joint
+   problems, one vectorised LM iteration for all of them), seeded at q_start; each start's cost
+   is then known exactly and the cheapest start is continued.
+3. **Joint solve.** Levenberg–Marquardt on the residuals of all 3 + 7N unknowns (the normal
+   equations are arrow-shaped: a Schur complement on the base block, N independent 7×7 solves),
+   bounds by projection. The cost has a long, curved, nearly flat valley (the base can slide
+   while the arm compensates; only λ_effort = 0.01 tilts it), where plain LM crawls with tiny
+   steps. So after each joint step the arms are *re-projected* onto the valley floor for the
+   new base by two batched IK iterations (variable projection: the step is judged by the cost
+   with the arms re-solved), which lets the base take long steps along the valley.
 """
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -33,11 +48,11 @@ from .costs import GoalModel
 from .kinematics import ArmKinematics
 from .metrics import per_pose_errors
 from .result import PlanStatus, SolverStats, Stage1Result
-from .stage2 import ik_point
 
+log = logging.getLogger(__name__)
 _EZ = np.array([0.0, 0.0, 1.0])
 REACH = 0.75  # [m] horizontal distance base -> gripper of a comfortable Fetch arm pose
-SCREEN_ITERATIONS = 12  # [-] iterations each start gets before the best one is continued
+SCREEN_ITERATIONS = 10  # [-] batched IK iterations of the screening of the starts
 
 
 class _BaseProblem:
@@ -67,6 +82,30 @@ class _BaseProblem:
         Q = np.clip(z[3:].reshape(self.N, self.n), self.lower, self.upper)
         z[3:] = Q.ravel()
         return z
+
+    def project_base(self, b):
+        b = np.asarray(b, dtype=np.float64).copy()
+        b[:2] = np.clip(b[:2], self.box[0], self.box[1])
+        b[2] = np.clip(b[2], -np.pi, np.pi)
+        return b
+
+    def base_cost(self, base):
+        """λ_effort ‖x‖² + the footprint hinge (the base-only part of the cost)."""
+        c = self.cfg.lambda_effort * float(base @ base)
+        if self.tree is not None:
+            rad = self.cfg.base_radius + self.cfg.base_clearance
+            d, _ = self.tree.query(base[:2], k=1, distance_upper_bound=rad)
+            if np.isfinite(d):
+                c += self.cfg.lambda_footprint * (rad - d) ** 2
+        return c
+
+    def reproject_arms(self, z, iters: int = 2):
+        """The arms re-solved (a few batched IK iterations) for the base of z, kept fixed."""
+        base = z[:3]
+        A_inv = np.linalg.inv(planar_T(*base))
+        Q, _ = solve_samples(self.kin, self.goal, A_inv[None] @ self.T_ref, z[3:].reshape(self.N, self.n),
+                             self.lower, self.upper, iters=iters)
+        return np.concatenate([base, Q.ravel()])
 
     def evaluate(self, z):
         cfg, N, n = self.cfg, self.N, self.n
@@ -108,7 +147,7 @@ class _BaseProblem:
         return cost, (Hbb, Hbq, Hqq), (gb, gq)
 
     @staticmethod
-    def step(H, g, mu):
+    def step(H, g, mu, frozen=None):
         """Damped Gauss–Newton step by the Schur complement on the base block (no dense solve:
         small dense LAPACK calls thrash under a busy thread pool)."""
         Hbb, Hbq, Hqq = H
@@ -117,6 +156,13 @@ class _BaseProblem:
         idx = np.arange(n)
         Hqq_d = Hqq.copy()
         Hqq_d[:, idx, idx] += mu * (Hqq[:, idx, idx] + 1e-9) + 1e-12
+        if frozen is not None and frozen.any():
+            # joints held at a bound by the gradient: out of this step (projected GN on the face)
+            keep = (~frozen).astype(np.float64)
+            Hqq_d = Hqq_d * keep[:, :, None] * keep[:, None, :]
+            Hqq_d[:, idx, idx] += frozen
+            Hbq = Hbq * keep[:, None, :]
+            gq = gq * keep
         Hbb_d = Hbb + np.diag(mu * (np.diag(Hbb) + 1e-9) + 1e-12)
         rhs = np.concatenate([np.swapaxes(Hbq, 1, 2), gq[:, :, None]], axis=2)  # (N, n, 4)
         X = np.linalg.solve(Hqq_d, rhs)
@@ -126,73 +172,184 @@ class _BaseProblem:
         dq = X[:, :, 3] - X[:, :, :3] @ db
         return -np.concatenate([db, dq.ravel()])
 
+    @staticmethod
+    def predicted_decrease(H, g, step):
+        """Decrease of the Gauss–Newton model c + 2 gᵀs + sᵀ H s for the step s."""
+        Hbb, Hbq, Hqq = H
+        gb, gq = g
+        N, n = gq.shape
+        db, dq = step[:3], step[3:].reshape(N, n)
+        quad = db @ Hbb @ db + 2.0 * np.einsum("i,kij,kj->", db, Hbq, dq) + np.einsum("ki,kij,kj->", dq, Hqq, dq)
+        return -(2.0 * (gb @ db + np.sum(gq * dq)) + quad)
+
     def solve(self, z0, max_it):
         z = self.project(z0)
         cost, H, g = self.evaluate(z)
-        mu, it, converged = 1e-3, 0, False
+        mu, nu, it, converged = 1e-3, 2.0, 0, False
         while it < max_it:
             it += 1
+            Q = z[3:].reshape(self.N, self.n)
+            gq = g[1]
+            frozen = ((Q <= self.lower + 1e-9) & (gq > 0)) | ((Q >= self.upper - 1e-9) & (gq < 0))
             try:
-                step = self.step(H, g, mu)
+                step = self.step(H, g, mu, frozen)
             except np.linalg.LinAlgError:
                 mu *= 10
                 continue
             zn = self.project(z + step)
+            if np.max(np.abs(step[:3])) > 1e-4:  # the base moved: arms back onto the valley floor
+                zn = self.reproject_arms(zn)
             cn, Hn, gn = self.evaluate(zn)
             if cn < cost:
+                # gain-ratio damping update (Nielsen): fewer rejected steps along the curved valley
+                pred = self.predicted_decrease(H, g, step)
+                rho = (cost - cn) / pred if pred > 0 else 1.0
                 rel = (cost - cn) / max(cost, 1e-300)
                 z, cost, H, g = zn, cn, Hn, gn
-                mu = max(mu * 0.2, 1e-10)
+                mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3), 1e-10)
+                nu = 2.0
                 if rel < self.cfg.tol or np.max(np.abs(step)) < 1e-9:
-                    converged = True
-                    break
+                    # a small decrease is not enough (it is also what crawling along the valley
+                    # looks like): stop only when the undamped Gauss–Newton model agrees
+                    Q = z[3:].reshape(self.N, self.n)
+                    frozen = ((Q <= self.lower + 1e-9) & (g[1] > 0)) | ((Q >= self.upper - 1e-9) & (g[1] < 0))
+                    try:
+                        pred0 = self.predicted_decrease(H, g, self.step(H, g, 1e-9, frozen))
+                    except np.linalg.LinAlgError:
+                        pred0 = 0.0
+                    if pred0 < self.cfg.tol * cost:
+                        converged = True
+                        break
             else:
-                mu *= 8.0
+                mu *= nu
+                nu *= 2.0
                 if mu > 1e8:
                     converged = True
                     break
         return z, cost, it, converged
 
 
+def ik_batch(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, Q0: np.ndarray, lower, upper,
+             iters: int = 10, good: float = 0.0, f_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Damped least-squares IK of B independent targets (B, 4, 4) at once, seeded at Q0 (B, n).
+
+    Each problem keeps its own damping and accepts only steps that lower its own c_goal.
+    Returns Q (B, n) and the per-problem residual cost Σ r² (B,).
+    """
+    f_ref = goal.features(T_target) if f_ref is None else f_ref
+    Q = np.clip(np.asarray(Q0, dtype=np.float64), lower, upper)
+    B, n = Q.shape
+    T, J = kin.fk_jac(Q)
+    r, Jr = goal.residual_jac(T, J, f_ref)
+    cost = np.einsum("br,br->b", r, r)
+    mu = np.full(B, 1e-3)
+    eye = np.eye(n)
+    active = cost > good
+    for _ in range(iters):
+        if not active.any():
+            break
+        JrT = np.swapaxes(Jr, 1, 2)
+        A = JrT @ Jr
+        gv = (JrT @ r[:, :, None])[:, :, 0]
+        d = np.einsum("bii->bi", A)
+        Ad = A + (mu[:, None] * (d + 1e-6))[:, :, None] * eye
+        step = -np.linalg.solve(Ad, gv[:, :, None])[:, :, 0]
+        Qn = np.clip(Q + step * active[:, None], lower, upper)
+        Tn, Jn = kin.fk_jac(Qn)
+        rn, Jrn = goal.residual_jac(Tn, Jn, f_ref)
+        cn = np.einsum("br,br->b", rn, rn)
+        ok = (cn < cost) & active
+        Q[ok], r[ok], Jr[ok], cost[ok] = Qn[ok], rn[ok], Jrn[ok], cn[ok]
+        mu = np.where(ok, np.maximum(mu * 0.3, 1e-9), mu * 10.0)
+        active &= (cost > good) & (mu < 1e8)
+    return Q, cost
+
+
+#: an arm configuration reaching forward at table height (a second IK seed besides q_start)
+Q_FORWARD = np.array([0.0, -0.3, 0.0, 1.2, 0.0, 0.8, 0.0])
+
+
+def solve_samples(kin, goal, T_loc, Q0, lower, upper, iters: int, good_m: float = 1e-8,
+                  passes: int = 1):
+    """IK of consecutive samples T_loc (N, 4, 4) (one base): batched IK from Q0, then samples
+    still off target are re-seeded from their neighbours' answers (the arm moves little between
+    neighbouring samples, which gets an IK that fell into a local minimum at a joint limit out).
+    Returns Q (N, n) and the per-sample cost."""
+    good = goal.m * good_m
+    f_ref = goal.features(T_loc)
+    Q, c = ik_batch(kin, goal, T_loc, Q0, lower, upper, iters=iters, good=good, f_ref=f_ref)
+    N = len(T_loc)
+    for _ in range(passes):
+        bad = np.flatnonzero(c > goal.m * 1e-6)
+        if len(bad) == 0 or N < 2:
+            break
+        seeds = np.concatenate([Q[np.maximum(bad - 1, 0)], Q[np.minimum(bad + 1, N - 1)]])
+        tb = np.concatenate([bad, bad])
+        Qn, cn = ik_batch(kin, goal, T_loc[tb], seeds, lower, upper, iters=iters, good=good, f_ref=f_ref[tb])
+        for k in range(2):
+            sl = slice(k * len(bad), (k + 1) * len(bad))
+            better = cn[sl] < c[bad]
+            Q[bad[better]], c[bad[better]] = Qn[sl][better], cn[sl][better]
+    return Q, c
+
+
+def _starts(T_s: np.ndarray, guesses) -> list[np.ndarray]:
+    """The caller's guesses, then analytic placements facing the samples (module docstring)."""
+    out = [np.asarray(g, dtype=np.float64).reshape(3) for g in guesses]
+    c = T_s[:, :2, 3].mean(0)
+    heading = float(np.arctan2(c[1], c[0]))
+    ax = T_s[:, :2, 0].sum(0)  # mean approach direction (gripper x) in the floor plane
+    approach = float(np.arctan2(ax[1], ax[0])) if np.linalg.norm(ax) > 1e-6 else heading
+    for th in (heading, approach, heading + 0.6, heading - 0.6):
+        b = np.array([c[0] - REACH * np.cos(th), c[1] - REACH * np.sin(th), np.arctan2(np.sin(th), np.cos(th))])
+        if all(np.linalg.norm(b[:2] - o[:2]) > 0.1 or abs(np.angle(np.exp(1j * (b[2] - o[2])))) > 0.15 for o in out):
+            out.append(b)
+    return out
+
+
 def solve_stage1(kin: ArmKinematics, goal: GoalModel, T_be_ref: np.ndarray, q_start: np.ndarray,
-                 lower, upper, cfg: Stage1Config = Stage1Config(), points_b=None) -> Stage1Result:
-    """Choose the base pose for the reference T_be_ref (K, 4, 4) given in the current base {b}."""
+                 lower, upper, cfg: Stage1Config | None = None, points_b=None,
+                 initial_bases=None) -> Stage1Result:
+    """Choose the base pose for the reference T_be_ref (K, 4, 4) given in the current base {b}.
+
+    ``initial_bases``: the caller's guesses of (x, y, θ) (default: the current pose, zeros);
+    the analytic starts are added to them up to ``cfg.n_starts`` in all.
+    """
+    cfg = cfg or Stage1Config()
     t0 = time.perf_counter()
     K = len(T_be_ref)
     idx = np.unique(np.round(np.linspace(0, K - 1, min(cfg.n_samples, K))).astype(int))
     T_s = np.asarray(T_be_ref)[idx]
-    prob = _BaseProblem(kin, goal, T_s, np.asarray(lower), np.asarray(upper), cfg, points_b)
-    c = T_s[:, :2, 3].mean(0)
-    heading = float(np.arctan2(c[1], c[0]))
-    starts = [np.zeros(3)]
-    for dth in (0.0, 0.6, -0.6):
-        th = heading + dth
-        starts.append(np.array([c[0] - REACH * np.cos(th), c[1] - REACH * np.sin(th), heading]))
-    starts = starts[: cfg.n_starts]
-    # every start gets a short budget; the best one then runs to convergence
-    cands = []
-    total_it = 0
-    for b0 in starts:
-        A_inv = np.linalg.inv(planar_T(*b0))
-        Q0 = np.zeros((len(idx), kin.n))
-        q = np.clip(q_start, lower, upper)
-        for k in range(len(idx)):
-            q = ik_point(kin, goal, A_inv @ T_s[k], q, lower, upper, iters=10, tol=1e-2,
-                         good=goal.m * 1e-6)
-            Q0[k] = q
-        z, cost, it, conv = prob.solve(np.concatenate([b0, Q0.ravel()]), SCREEN_ITERATIONS)
-        total_it += it
-        cands.append((cost, z, conv))
-    cost, z, conv = min(cands, key=lambda c: c[0])
-    if not conv:
-        z, cost, it, conv = prob.solve(z, max(1, cfg.max_iterations - SCREEN_ITERATIONS))
-        total_it += it
+    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    prob = _BaseProblem(kin, goal, T_s, lower, upper, cfg, points_b)
+    guesses = [np.zeros(3)] if initial_bases is None else list(initial_bases)
+    starts = _starts(T_s, guesses)
+    starts = starts[: max(cfg.n_starts, len(guesses))]
+    starts = [prob.project_base(b) for b in starts]
+    S, N, n = len(starts), len(idx), kin.n
+    # screening: one batched IK of every sample of every start
+    A_inv = np.stack([np.linalg.inv(planar_T(*b)) for b in starts])  # (S, 4, 4)
+    T_loc = (A_inv[:, None] @ T_s[None]).reshape(S * N, 4, 4)
+    seeds = [np.clip(q_start, lower, upper), np.clip(Q_FORWARD, lower, upper)]
+    Qa, ca = ik_batch(kin, goal, np.concatenate([T_loc] * len(seeds)),
+                      np.concatenate([np.broadcast_to(q, (S * N, n)) for q in seeds]), lower, upper,
+                      iters=SCREEN_ITERATIONS, good=goal.m * 1e-8)
+    pick = np.argmin(ca.reshape(len(seeds), S * N), axis=0)  # the better seed per sample
+    Qs = Qa.reshape(len(seeds), S * N, n)[pick, np.arange(S * N)]
+    rc = ca.reshape(len(seeds), S * N)[pick, np.arange(S * N)]
+    screen = np.array([cfg.lambda_goal * rc[k * N:(k + 1) * N].sum() + prob.base_cost(starts[k])
+                       for k in range(S)])
+    best = int(np.argmin(screen))
+    log.debug("stage1 screening: %s", [(np.round(b, 3).tolist(), round(float(c), 4)) for b, c in zip(starts, screen)])
+    z0 = np.concatenate([starts[best], Qs[best * N:(best + 1) * N].ravel()])
+    z, cost, it, conv = prob.solve(z0, cfg.max_iterations)
+    total_it = SCREEN_ITERATIONS + it
     base = z[:3]
-    Q = z[3:].reshape(len(idx), kin.n)
+    Q = z[3:].reshape(N, n)
     T_bx = planar_T(*base)
     et, er = per_pose_errors(T_bx[None] @ kin.fk(Q), T_s)
     stats = SolverStats(iterations=total_it, seconds=time.perf_counter() - t0, cost=float(cost),
-                        converged=bool(conv), message=f"{len(starts)} starts")
+                        converged=bool(conv), message=f"{S} starts screened, start {best} continued")
     return Stage1Result(status=PlanStatus.SUCCESS if conv else PlanStatus.MAX_ITERATIONS,
                         base=base.copy(), T_bx=T_bx, sample_indices=idx, q_samples=Q,
-                        trans_err=et, rot_err=er, stats=stats, starts=len(starts))
+                        trans_err=et, rot_err=er, stats=stats, starts=S)

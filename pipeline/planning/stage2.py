@@ -40,7 +40,7 @@ from ..errors import InputError
 from .collision_field import PointCloudField
 from .config import Stage2Config
 from .costs import GoalModel
-from .kinematics import ArmKinematics
+from .kinematics import ArmKinematics, cross3
 from .metrics import per_pose_errors
 from .result import PlanStatus, SolverStats, Stage2Result
 from .spheres import RobotSpheres
@@ -89,11 +89,12 @@ class TrajectoryProblem:
         terms = {}
         if jac:
             p = T[:, None, :3, 3]
-            Jv = np.swapaxes(np.cross(W, p - O), 1, 2)
+            Jv = np.swapaxes(cross3(W, p - O), 1, 2)
             J = np.concatenate([Jv, np.swapaxes(W, 1, 2)], axis=1)
             r, Jr = self.goal.residual_jac(T, J, self.f_ref)
-            H = lam * np.einsum("bri,brj->bij", Jr, Jr)
-            g = lam * np.einsum("bri,br->bi", Jr, r)
+            JrT = np.swapaxes(Jr, 1, 2)
+            H = lam * (JrT @ Jr)
+            g = lam * (JrT @ r[:, :, None])[:, :, 0]
         else:
             r = self.goal.features(T) - self.f_ref
         terms["goal"] = lam * float(np.sum(r * r))
@@ -154,9 +155,9 @@ class TrajectoryProblem:
         reuse is exact, not an approximation.
         """
         c = self._cache
-        if c is not None and c["C"].shape == C.shape:
-            if np.max(np.linalg.norm(C - c["C"], axis=-1)) < self._SLACK / 2:
-                return c
+        if (c is not None and c["C"].shape == C.shape
+                and np.max(np.linalg.norm(C - c["C"], axis=-1)) < self._SLACK / 2):
+            return c
         cfg, sp = self.cfg, self.spheres
         c = {"C": C.copy(), "scene_b": None, "scene_s": None}
         if self.field is not None and not self.field.empty:
@@ -171,14 +172,12 @@ class TrajectoryProblem:
         return c
 
     def _sphere_centers(self, G: np.ndarray) -> np.ndarray:
-        s = self.spheres
-        Gk = G[:, s.depth]
-        return np.einsum("bsij,sj->bsi", Gk[..., :3, :3], s.c0) + Gk[..., :3, 3]
+        return self.spheres.centers(G)
 
     def _point_jac(self, W, O, c, depth, b) -> np.ndarray:
         """Jacobians (K, 3, n) of points c (K, 3) on links of ``depth`` at nodes ``b``."""
         r = c[:, None, :] - O[b]  # (K, n, 3)
-        Jc = np.cross(W[b], r)
+        Jc = cross3(W[b], r)
         Jc *= (np.arange(self.n)[None, :] < depth[:, None])[..., None]
         return np.swapaxes(Jc, 1, 2)
 
@@ -207,7 +206,7 @@ class TrajectoryProblem:
         """Min scene clearance (sphere surface to nearest point) and min self distance [m]."""
         if self.spheres is None:
             return float("inf"), float("inf")
-        G, W, O = self.kin.joint_frames(Q)
+        G, _, _ = self.kin.joint_frames(Q)
         C = self._sphere_centers(G)
         scene = float("inf")
         if self.field is not None and not self.field.empty:
@@ -366,7 +365,7 @@ def solve_lm(prob: TrajectoryProblem, Q0: np.ndarray, max_iterations: int) -> tu
 
 
 def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: np.ndarray,
-                 q_start: np.ndarray, lower, upper, vlim, cfg: Stage2Config = Stage2Config(),
+                 q_start: np.ndarray, lower, upper, vlim, cfg: Stage2Config | None = None,
                  spheres: RobotSpheres | None = None, field: PointCloudField | None = None,
                  Q_init: np.ndarray | None = None, ref_indices: np.ndarray | None = None,
                  raise_on_failure: bool = True, ik_fallback=None) -> Stage2Result:
@@ -377,6 +376,7 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
     """
     from ..errors import NoSolutionFound
 
+    cfg = cfg or Stage2Config()
     t0 = time.perf_counter()
     T_target = np.asarray(T_target, dtype=np.float64)
     if T_target.ndim != 3 or len(T_target) < 2:
@@ -400,8 +400,10 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
         Q, it2, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
         iters += it2
         scene, selfd = prob.clearances(Q)
-    Q = rate_limit(Q, prob.lower, prob.upper, prob.cap)
-    scene, selfd = prob.clearances(Q)
+    Q_lim = rate_limit(Q, prob.lower, prob.upper, prob.cap)
+    if not np.array_equal(Q_lim, Q):  # the projection moved something: measure again
+        Q = Q_lim
+        scene, selfd = prob.clearances(Q)
     T_fk = kin.fk(Q)
     et, er = per_pose_errors(T_fk, T_target)
     qd = np.diff(Q, axis=0) / dt[:, None]

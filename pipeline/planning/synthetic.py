@@ -57,7 +57,7 @@ def add_noise(T: np.ndarray, rng: np.random.Generator, sigma_pos: float = 0.005,
     for i in range(n):
         out[i, :3, :3] = T[i, :3, :3] @ so3_exp(rng.normal(0, sigma_rot, 3))
     cand = np.setdiff1d(np.arange(n), np.asarray(protect))
-    k = int(round(outlier_frac * n))
+    k = round(outlier_frac * n)
     idx = np.sort(rng.choice(cand, size=min(k, len(cand)), replace=False)) if k else np.array([], int)
     for i in idx:
         u = rng.normal(size=3)

@@ -45,7 +45,7 @@ class TimedTrajectory:
                 float(np.max(np.abs(self.qdd) / self.acceleration_limit)))
 
 
-def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig = TimingConfig(),
+def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig | None = None,
                       s_waypoints=None) -> TimedTrajectory:
     """TOPP-RA over the waypoints (T+1, n); ``s_waypoints`` the path parameter of each (default:
     cumulative joint-space distance)."""
@@ -53,6 +53,7 @@ def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig = TimingCon
     import toppra.algorithm as algo
     from toppra import constraint
 
+    cfg = cfg or TimingConfig()
     t0 = time.perf_counter()
     Q = np.asarray(q_waypoints, dtype=np.float64)
     if Q.ndim != 2 or len(Q) < 2 or not np.all(np.isfinite(Q)):

@@ -3,7 +3,14 @@
 Cases: procedurally generated hand-like pick-and-place trajectories (pipeline.planning.synthetic)
 of 50, 100, 200 and 400 waypoints, clean and noisy (σ 5 mm and 3° per axis, 5 % outliers),
 with and without obstacles near the path, and a partly out-of-reach one; fixed base (Stage II
-compared alone) and, for some, the base chosen by Stage I. Errors are against the CLEAN
+compared alone) and, for some, the base chosen by Stage I. Plus the synthetic tasks
+(``hrt1 synth``, pipeline.synth; generated once into ``--synth-dir`` and reused, the same seed
+giving the same files): ``synth-TASK`` tracks the ideal gripper trajectory T_be = T_bc · T_ce of
+the demo at the demo's torso height, in a scene cloud from the depth of the live frames (the
+same world without the demonstrator, whose arm would sit on the path in the demo frames; the
+objects are where the live scene put them), back-projected and moved into the demo base frame
+with the true poses (T_bw^demo · T_wb^live · T_bc^live), fixed base; ``synth-TASK-noisy`` is the same with the
+benchmark's noise and outliers added, planned with Stage I. Errors are against the CLEAN
 reference at every REF row (rows a method dropped or skipped get the joint-space interpolation
 of their neighbours). Row keys: case, waypoints, method, status, stage1_s, stage2_s, toppra_s,
 e_trans_m, e_rot_rad, max_vel_ratio, min_clearance_m, reached_frac.
@@ -35,6 +42,66 @@ def bench_args(p) -> None:
     p.add_argument("--repeat", type=int, default=1, help="runs per case (medians reported)")
     p.add_argument("--paper-max", type=int, default=400, help="largest size the paper method runs on")
     p.add_argument("--quick", action="store_true", help="fixed-base clean + noisy cases only")
+    p.add_argument("--synth", default="move_box,box_on_plate,toy_in_bin,bottle_on_shelf",
+                   help="comma-separated synthetic tasks to add as cases ('' for none)")
+    p.add_argument("--synth-seed", type=int, default=0, help="seed of the synthetic scenes")
+    p.add_argument("--synth-dir", default=None,
+                   help="folder of generated scenes (default: <tmp>/hrt1-bench-synth); made if missing")
+
+
+def synth_cases(tasks, seed: int, folder):
+    """(case, n, T_clean, T_in, points_b, fixed_base, torso, grasp, release) of synthetic scenes."""
+    import os
+    import tempfile
+    import warnings
+    from pathlib import Path
+
+    import numpy as np
+
+    try:
+        from pipeline.demo_store import open_demo
+        from pipeline.synth import generate, load_truth
+        from pipeline.synth.camera import backproject
+    except ImportError as exc:  # pragma: no cover - the synth package is optional here
+        print(f"bench plan: synthetic tasks skipped ({exc})", file=sys.stderr)
+        return
+    from pipeline.planning.synthetic import add_noise
+
+    root = Path(folder or os.path.join(tempfile.gettempdir(), "hrt1-bench-synth"))
+    root.mkdir(parents=True, exist_ok=True)
+    for task in tasks:
+        scene = root / f"{task}-{seed}"
+        if not (scene / "truth" / "truth.json").is_file():
+            print(f"bench plan: generating {scene} ...", file=sys.stderr, flush=True)
+            generate(task, seed, scene, overwrite=True)
+        truth = load_truth(scene)
+        T_bc = np.asarray(truth.demo["T_bc"], dtype=np.float64)
+        T_be = T_bc[None] @ truth.demo["T_ce"]
+        torso = float(truth.info["robot"]["demo"]["torso"])
+        # the scene cloud: the live frames' depth (the same world without the demonstrator, whose
+        # arm would otherwise sit on the path), median over the frames, moved into the demo base
+        # frame through the true world poses of both bases
+        live = open_demo(scene / "live")
+        rob = truth.info["robot"]
+        T_bw = np.linalg.inv(np.asarray(rob["demo"]["T_wb"], dtype=np.float64))
+        T_b_clive = T_bw @ np.asarray(rob["live"]["T_wb"], dtype=np.float64) @ np.asarray(rob["live"]["T_bc"])
+        D = np.stack([live.depth_m(i) for i in range(live.num_frames)]).astype(np.float64)
+        D[D <= 0] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(D, axis=0)
+        ok = np.isfinite(med)
+        P_c = backproject(live.K, np.where(ok, med, 0.0)).reshape(-1, 3)[ok.ravel()]
+        P_b = P_c @ T_b_clive[:3, :3].T + T_b_clive[:3, 3]
+        P_b = P_b[P_b[:, 2] > 0.02]  # the floor is not an obstacle of the arm
+        key = np.floor(P_b / 0.01).astype(np.int64)
+        _, first = np.unique(key, axis=0, return_index=True)
+        P_b = P_b[np.sort(first)]
+        n = len(T_be)
+        g, r = truth.grasp_frame, truth.release_frame
+        yield f"synth-{task}", n, T_be, T_be, P_b, True, torso, g, r
+        Tn, _ = add_noise(T_be, np.random.default_rng([seed, n, len(task)]), protect=(0, g, r))
+        yield f"synth-{task}-noisy", n, T_be, Tn, P_b, False, torso, g, r
 
 
 def cases(sizes, quick: bool):
@@ -111,10 +178,18 @@ def collect(args) -> list:
     logging.getLogger("pipeline.planning").setLevel(logging.WARNING)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     sizes = [int(s) for s in args.sizes.split(",")]
-    robot = planning_robot(0.0)
     rows = []
-    for case, n, T_clean, T_in, pts, fixed in cases(sizes, args.quick):
-        req = PlanRequest.build(T_in, points_b=pts, grasp_index=0, release_index=n - 1)
+    synth = [t.strip() for t in (getattr(args, "synth", "") or "").split(",") if t.strip()]
+    all_cases = [c + (0.0, 0, c[1] - 1) for c in cases(sizes, args.quick)]
+
+    def _cases():
+        yield from all_cases
+        if not args.quick and synth:
+            yield from synth_cases(synth, getattr(args, "synth_seed", 0), getattr(args, "synth_dir", None))
+
+    for case, n, T_clean, T_in, pts, fixed, torso, grasp, release in _cases():
+        robot = planning_robot(round(torso, 6))
+        req = PlanRequest.build(T_in, points_b=pts, torso_lift=torso, grasp_index=grasp, release_index=release)
         for method in methods:
             if method == "paper" and n > args.paper_max:
                 continue
@@ -132,7 +207,7 @@ def collect(args) -> list:
                     if s2 is None:
                         runs.append({"status": status})
                         continue
-                    kept = refine_reference(T_in, 0, n - 1).kept_indices
+                    kept = refine_reference(T_in, grasp, release).kept_indices
                     secs = {"stage2": s2.stats.seconds}
                     base_T = np.eye(4)
                     if len(s2.q) - 1 != len(kept):

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     with tqdm(total=config.frames + config.live_frames, desc=f"synth {args.task}", unit="frame",
-              file=sys.stderr, leave=False) as bar:
+              file=sys.stderr, leave=False, disable=None) as bar:  # None: off when not a TTY
         result = generate(args.task, args.seed, args.out, config, overwrite=args.overwrite,
                           progress=bar.update)
     s = result.summary
