@@ -48,7 +48,7 @@ def test_refuses_to_overwrite_and_names_the_folder(capsys, tmp_path):
     summary = json.loads(cap.out)
     assert summary["task"] == "move_box" and summary["demo_frames"] == 12 and summary["live_frames"] == 2
     assert summary["goal_demo_final"] and not summary["goal_demo_initial"] and summary["reachable"]
-    assert "frame" in cap.err  # the progress bar is on stderr
+    assert "frame/s" not in cap.err  # no progress bar when stderr is not a terminal (CI logs)
     assert sorted(p.name for p in out.iterdir()) == ["demo", "live", "truth"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]
 
