@@ -7,7 +7,7 @@ the same prefix, and the CDR our codecs write (:mod:`robot_bridge.messages`) is 
 publish and subscribe there. The ``hrt1/...`` and ``sim/...`` keys are ours: a robot-side agent
 (the simulated robot, or a small node on a real robot) answers them; a bare ROS 2 robot does not.
 
-The table :data:`TOPICS` is the one definition; the README section is generated from it
+The table :data:`TOPICS` is the one definition; README.md embeds the table generated from it
 (:func:`markdown_table`) and a test keeps the two equal.
 """
 from __future__ import annotations
@@ -139,7 +139,7 @@ def topic(name: str) -> Topic:
 
 
 def markdown_table(prefix: str = "<prefix>") -> str:
-    """The key space as a Markdown table (the README section embeds this text)."""
+    """The key space as a Markdown table (README.md embeds this text)."""
     rows = ["| key | type | direction | rate | content |", "| --- | --- | --- | --- | --- |"]
     for t in TOPICS:
         rows.append(f"| `{prefix}/{t.key}` | `{t.msgtype}` | {t.direction} | {t.rate} | {t.description} |")

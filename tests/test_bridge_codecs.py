@@ -185,8 +185,8 @@ def test_key_space():
         assert t.msgtype in M.MESSAGES or t.msgtype in ("liveliness", "json (query)")
 
 
-def test_readme_section_has_the_key_table():
-    text = (REPO / "robot_bridge" / "README_SECTION.md").read_text()
+def test_readme_has_the_key_table():
+    text = (REPO / "README.md").read_text()
     assert markdown_table() in text, "regenerate the table: python -m robot_bridge.keys"
 
 

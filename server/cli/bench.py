@@ -72,22 +72,46 @@ def _cpu_count() -> int:
 
 # ----------------------------------------------------------------------------- registry
 
-BENCHMARKS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], Row]]] = {
-    "synth": ("render and write a synthetic demo (target: 100 frames in < 30 s)", _synth_args, _synth_run),
+# name -> (help, module in server.cli or "" for this one, add-arguments function, run function).
+# The modules are imported only when their benchmark runs, so `hrt1 bench --help` stays fast.
+BENCHMARKS: dict[str, tuple[str, str, str, str]] = {
+    "synth": ("render and write a synthetic demo (target: 100 frames in < 30 s)", "", "_synth_args", "_synth_run"),
+    "plan": ("trajectory planning: hrt1 vs ik vs paper, side by side", "bench_plan", "bench_args", "bench_run"),
+    "transfer": ("hand-to-gripper transfer: ugcs vs baseline vs the paper's setting", "bench_transfer",
+                 "add_arguments", "run_bench_transfer"),
+    "bridge": ("robot bridge on loopback: camera fps, command latency, tracking, heartbeat stop",
+               "bench_bridge", "add_arguments", "run_bench_bridge"),
+    "understand": ("video understanding: masks and hands on a synthetic demo", "bench_understand",
+                   "add_arguments", "run_bench_understand"),
 }
-from .bench_plan import bench_args as _plan_args, bench_run as _plan_run  # noqa: E402
 
-BENCHMARKS["plan"] = ("trajectory planning: hrt1 vs ik vs paper, side by side", _plan_args, _plan_run)
+
+def _function(module: str, name: str) -> Callable:
+    import importlib
+    import sys
+
+    mod = importlib.import_module(f"{__package__}.{module}") if module else sys.modules[__name__]
+    return getattr(mod, name)
+
+
+def _available(module: str) -> bool:
+    import importlib.util
+
+    return not module or importlib.util.find_spec(f"{__package__}.{module}") is not None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmarks (synth, ...) printing figures and JSON",
-                       description="Run a benchmark; prints its figures and a JSON row (only the row with --json).")
+    p = sub.add_parser("bench", help="benchmarks (synth, plan, transfer, bridge, ...) printing figures and JSON",
+                       description="Run a benchmark; prints its figures and JSON rows (only the rows with --json). "
+                                   "Exit status 1 when a benchmark reports a missed target.")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH")
-    for name, (help_text, add_args, _run) in BENCHMARKS.items():
+    for name, (help_text, module, add_args, _run) in BENCHMARKS.items():
+        if not _available(module):
+            continue
         bp = bsub.add_parser(name, help=help_text, description=help_text)
-        add_args(bp)
-        bp.add_argument("--json", action="store_true", help="print only the JSON row")
+        _function(module, add_args)(bp)
+        if not any("--json" in a.option_strings for a in bp._actions):
+            bp.add_argument("--json", action="store_true", help="print only the JSON rows")
     p.set_defaults(func=run, _bench_parser=p)
 
 
@@ -95,6 +119,9 @@ def run(args: argparse.Namespace) -> int:
     if not getattr(args, "bench", None):
         args._bench_parser.print_help()
         return 2
-    row = BENCHMARKS[args.bench][2](args)
-    print(json.dumps(row))
-    return 0 if row.get("pass", True) else 1
+    _help, module, _add, run_name = BENCHMARKS[args.bench]
+    result = _function(module, run_name)(args)
+    rows = result if isinstance(result, list) else [result]
+    for row in rows:
+        print(json.dumps(row))
+    return 0 if all(r.get("pass", True) for r in rows) else 1
