@@ -13,7 +13,7 @@ def register(subparsers) -> None:
         description="A simulated Fetch on the robot bridge's key space: executes joint trajectories at "
         "100 Hz, drives a differential base with odometry noise, renders its head camera's RGB-D of a "
         "synthetic table scene, grasps objects kinematically, stops on a lost heartbeat or e-stop. "
-        "See the README section "Robot bridge" for the keys.",
+        "See the README's 'Robot bridge' section for the keys.",
     )
     from robot_bridge.sim.cli import add_arguments, run
 
