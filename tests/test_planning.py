@@ -254,6 +254,6 @@ def test_batched_ik_reaches_fk_targets(robot):
 
     rng = np.random.default_rng(4)
     Q = rng.uniform(robot.lower * 0.6, robot.upper * 0.6, (30, 7))
-    Qs, c = ik_batch(robot.kin, robot.goal, robot.kin.fk(Q), Q + rng.normal(0, 0.05, Q.shape),
+    _, c = ik_batch(robot.kin, robot.goal, robot.kin.fk(Q), Q + rng.normal(0, 0.05, Q.shape),
                      robot.lower, robot.upper, iters=30)
     assert np.all(c < robot.goal.m * 1e-8)

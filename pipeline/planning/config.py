@@ -80,10 +80,13 @@ class Stage1Config:
     bounds_margin: float = 1.0  # [m] ours: x_min, x_max = scene cloud xy extent ± this
     floor_z: float = 0.05  # [m] points below this height are floor, ignored by the footprint
     tol: float = 1e-3  # [-] relative decrease (actual and GN-predicted) that stops the solver
+    joint_margin: float = 0.0  # [rad] ours, off: Stage I keeps the sampled arm configurations this
+    #                            far inside the joint limits (0.1 and 0.2 tried: they move the
+    #                            optimum to other, costlier bases and do not fix every case)
 
     def __post_init__(self):
-        for n in ("lambda_effort", "lambda_goal", "base_radius", "bounds_margin"):
-            _positive(f"Stage1Config.{n}", getattr(self, n), allow_zero=n == "lambda_effort")
+        for n in ("lambda_effort", "lambda_goal", "base_radius", "bounds_margin", "joint_margin"):
+            _positive(f"Stage1Config.{n}", getattr(self, n), allow_zero=n in ("lambda_effort", "joint_margin"))
         if self.n_samples < 1 or self.max_iterations < 1 or self.n_starts < 1:
             raise InputError("Stage1Config: n_samples, max_iterations and n_starts must be >= 1")
 

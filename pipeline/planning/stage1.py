@@ -321,6 +321,8 @@ def solve_stage1(kin: ArmKinematics, goal: GoalModel, T_be_ref: np.ndarray, q_st
     idx = np.unique(np.round(np.linspace(0, K - 1, min(cfg.n_samples, K))).astype(int))
     T_s = np.asarray(T_be_ref)[idx]
     lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    margin = np.minimum(cfg.joint_margin, 0.25 * (upper - lower))
+    lower, upper = lower + margin, upper - margin
     prob = _BaseProblem(kin, goal, T_s, lower, upper, cfg, points_b)
     guesses = [np.zeros(3)] if initial_bases is None else list(initial_bases)
     starts = _starts(T_s, guesses)
