@@ -26,6 +26,13 @@ VERBS: dict[str, str] = {
     "bench": "benchmarks (synth, ...) printing figures and JSON",
     "sim_robot": "run a simulated Fetch on the zenoh robot bridge",
     "plan": "plan a robot trajectory (refine, base, joints, TOPP-RA) for a reference",
+    "align": "relative object pose demo -> live (features + depth + RANSAC + ICP), score, flag",
+    "transfer_live": "the demo gripper trajectory moved to the live scene (REF.npz for 'hrt1 plan')",
+    "serve": "run the operator console (web pages, REST API, 3D view)",
+    "worker": "take console jobs over zenoh (a remote GPU box)",
+    "demo": "the main job: sample scene + simulated robot + console, prints the URL",
+    "understand": "object masks and per-frame 3D hands of a demo (video understanding)",
+    "hands": "the hands of one image (MediaPipe or a HaMeR file), depth-aligned",
 }
 
 

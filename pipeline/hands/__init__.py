@@ -1,0 +1,40 @@
+"""Hands: per-frame 3D hands from RGB(-D), aligned to depth (DESIGN.md §5).
+
+Backends (one explicit registry, :data:`BACKENDS`):
+
+- ``mediapipe`` (default): MediaPipe hand landmarks, offline, tiled search for small hands
+  (:mod:`.mediapipe_backend`);
+- ``hamer``: HaMeR's own output files or the HRT1 authors' processed ones (:mod:`.hamer`), and
+  (a zenoh worker protocol to serve an estimator from a GPU machine is not written yet);
+- ``oracle``: a synthetic scene's truth with HaMeR-like noise (:mod:`.oracle`).
+
+Then :func:`align_hand` (the paper's Eq. 1) and :func:`build_track` (temporal handling).
+"""
+from __future__ import annotations
+
+from .align import AlignConfig, align_hand, occluder_mask, visible_vertex_distance
+from .temporal import HandTrackResult, TemporalConfig, build_track
+from .types import BONES, KEYPOINT_NAMES, HandEstimator, HandObservation
+
+BACKENDS: dict[str, str] = {
+    "mediapipe": "MediaPipe hand landmarks (offline, CPU), tiled search for small hands",
+    "hamer": "HaMeR results (files per frame: out/hamer/model/ or hamer_out/)",
+    "oracle": "a synthetic scene's true hand with HaMeR-like noise",
+}
+DEFAULT_BACKEND = "mediapipe"
+
+__all__ = [
+    "BACKENDS",
+    "BONES",
+    "DEFAULT_BACKEND",
+    "KEYPOINT_NAMES",
+    "AlignConfig",
+    "HandEstimator",
+    "HandObservation",
+    "HandTrackResult",
+    "TemporalConfig",
+    "align_hand",
+    "build_track",
+    "occluder_mask",
+    "visible_vertex_distance",
+]

@@ -1,0 +1,412 @@
+"""The embedded default object backend: a prompt -> segmentation from colour and depth -> tracking.
+
+No learned model, CPU only (OpenCV):
+
+1. **Support plane.** On the first frame a plane is fitted (RANSAC) to the depth points in a
+   ring around the prompt box: the table the object stands on. Its height map
+   ``h(p) = n·p + d`` (n towards the camera) splits "above the support" from the support.
+2. **First mask.** GrabCut seeded by depth: inside the box, pixels above the support are
+   probable foreground (the largest connected blob of them, eroded, definite foreground),
+   support pixels and everything outside the box background. Without depth, plain GrabCut
+   from the box.
+3. **Tracking.** For each next frame the last mask is carried by dense optical flow (DIS,
+   backward flow, so the warp has no holes), then re-segmented by GrabCut seeded from it:
+   its eroded core definite foreground, the rest probable foreground, a band around it
+   probable background; support pixels, the given occluders (the hand's mask, from the hands
+   stage) and the other objects' masks of that frame are background. The result keeps only
+   above-support pixels (where depth is valid) and the blobs that overlap the carried mask.
+   A result whose area jumps (``area_jump``) is refused for the carried mask, with a message.
+
+Objects are segmented in prompt order each frame and later ones exclude earlier ones' pixels:
+give the object that ends up on top (the manipulated one) first.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from .types import ObjectTrack, Prompt, mask_box
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClassicalConfig:
+    ring_px: int = 40  # [px] width of the ring around the box where the support plane is fitted
+    plane_inlier_m: float = 0.008  # [m] RANSAC inlier distance
+    plane_iters: int = 150
+    above_m: float = 0.006  # [m] minimum height above the support of an object pixel
+    box_margin_px: int = 4  # [px] the box is grown by this before segmenting
+    grabcut_iters_first: int = 5
+    grabcut_iters_track: int = 3
+    roi_margin_px: int = 30  # [px] the tracking ROI around the carried mask
+    erode_px: int = 4  # [px] the carried mask's core (definite foreground)
+    band_px: int = 12  # [px] band of probable background around the carried mask
+    occluder_dilate_px: int = 2  # [px]
+    area_jump: float = 2.5  # a new mask more than this x (or less than 1/this) the last is refused
+    min_area_px: int = 30
+    flow: bool = True
+    radius_margin: float = 1.2  # object pixels lie within this x the first mask's 3D radius of its centre
+    radius_pad_m: float = 0.01  # [m] ... plus this
+    geometric_union: bool = False  # add above-support pixels near the object that GrabCut dropped
+
+
+@dataclasses.dataclass
+class SupportPlane:
+    """``n·p + d = h`` [m] (n unit, towards the camera), in the camera frame."""
+
+    n: np.ndarray
+    d: float
+
+    def height(self, P: np.ndarray) -> np.ndarray:
+        return P @ self.n + self.d
+
+
+def _points(depth_m: np.ndarray, K: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    z = depth_m[ys, xs].astype(np.float64)
+    return np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
+def fit_support_plane(depth_m: np.ndarray, K: np.ndarray, box, config: ClassicalConfig,
+                      exclude: np.ndarray | None = None, seed: int = 0) -> SupportPlane | None:
+    """RANSAC plane through the valid depth points in a ring around ``box``; None if too few."""
+    H, W = depth_m.shape
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    r = config.ring_px
+    ring = np.zeros((H, W), bool)
+    ring[max(y0 - r, 0):min(y1 + r, H), max(x0 - r, 0):min(x1 + r, W)] = True
+    ring[max(y0, 0):min(y1, H), max(x0, 0):min(x1, W)] = False
+    ring &= depth_m > 0
+    if exclude is not None:
+        ring &= ~exclude
+    ys, xs = np.nonzero(ring)
+    if len(xs) < 50:
+        return None
+    P = _points(depth_m, K, ys, xs)
+    rng = np.random.default_rng(seed)
+    if len(P) > 4000:
+        P = P[rng.choice(len(P), 4000, replace=False)]
+    best_n, best_d, best_count = None, 0.0, 0
+    for _ in range(config.plane_iters):
+        a, b, c = P[rng.choice(len(P), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        nn = np.linalg.norm(n)
+        if nn < 1e-9:
+            continue
+        n = n / nn
+        d = -float(n @ a)
+        count = int((np.abs(P @ n + d) < config.plane_inlier_m).sum())
+        if count > best_count:
+            best_n, best_d, best_count = n, d, count
+    if best_n is None or best_count < 0.3 * len(P):
+        return None
+    inl = P[np.abs(P @ best_n + best_d) < config.plane_inlier_m]
+    c = inl.mean(axis=0)
+    n = np.linalg.svd(inl - c, full_matrices=False)[2][-1]
+    if n @ c > 0:  # towards the camera: the camera (origin) has positive height
+        n = -n
+    return SupportPlane(n, -float(n @ c))
+
+
+def _above(depth_m: np.ndarray, K: np.ndarray, plane: SupportPlane | None, roi, config: ClassicalConfig):
+    """(above, support) bool masks of the ROI (valid depth only); None, None without plane/depth."""
+    if plane is None:
+        return None, None
+    x0, y0, x1, y1 = roi
+    d = depth_m[y0:y1, x0:x1]
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    valid = d > 0
+    z = d.astype(np.float64)
+    P = np.stack([(xx - K[0, 2]) / K[0, 0] * z, (yy - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    h = P @ plane.n + plane.d
+    return valid & (h > config.above_m), valid & (h <= 0.5 * config.above_m)
+
+
+def _roi(box, shape, margin: int):
+    H, W = shape
+    x0, y0, x1, y1 = box
+    return (int(max(np.floor(x0) - margin, 0)), int(max(np.floor(y0) - margin, 0)),
+            int(min(np.ceil(x1) + margin, W)), int(min(np.ceil(y1) + margin, H)))
+
+
+def _grabcut(bgr_roi: np.ndarray, labels: np.ndarray, iters: int) -> np.ndarray | None:
+    fg = np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
+    bg = np.isin(labels, (cv2.GC_BGD, cv2.GC_PR_BGD))
+    if fg.sum() < 10 or bg.sum() < 10:
+        return None
+    m = labels.copy()
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(bgr_roi, m, None, bgd, fgd, iters, cv2.GC_INIT_WITH_MASK)
+    except cv2.error as exc:  # degenerate colour models
+        log.debug("grabCut failed: %s", exc)
+        return None
+    return np.isin(m, (cv2.GC_FGD, cv2.GC_PR_FGD))
+
+
+def _keep_overlapping(mask: np.ndarray, prior: np.ndarray, min_frac: float = 0.1) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask
+    keep = np.zeros(n, bool)
+    for k in range(1, n):
+        comp = lab == k
+        ov = np.logical_and(comp, prior).sum()
+        if ov >= min_frac * comp.sum() and ov > 0:
+            keep[k] = True
+    if not keep.any():
+        keep[1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))] = True
+    return keep[lab]
+
+
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+class ClassicalSegmenter:
+    """Box / click -> mask on one frame, and tracking of several objects through a video."""
+
+    name = "classical"
+
+    def __init__(self, config: ClassicalConfig | None = None):
+        self.config = config or ClassicalConfig()
+
+    # -- detect: the default has no detector, the operator's prompt is the box
+    def detect(self, rgb: np.ndarray, prompt: Prompt, depth_m: np.ndarray | None = None,
+               K: np.ndarray | None = None) -> tuple[float, float, float, float]:
+        H, W = rgb.shape[:2]
+        why = prompt.outside((H, W))
+        if why:
+            raise InputError(f"prompt outside the image: {why}")
+        if prompt.box is not None:
+            x0, y0, x1, y1 = prompt.box
+            return max(x0, 0.0), max(y0, 0.0), min(x1, float(W)), min(y1, float(H))
+        if prompt.point is not None:
+            return self._box_from_click(prompt.point, depth_m, K, (H, W))
+        raise InputError("the classical object backend needs a box or a click prompt, not a text "
+                         f"({prompt.text!r}); text prompts need the GroundingDINO backend")
+
+    def _box_from_click(self, point, depth_m, K, shape, half: int = 100):
+        H, W = shape
+        u, v = int(point[0]), int(point[1])
+        box = (max(u - 40, 0), max(v - 40, 0), min(u + 40, W), min(v + 40, H))
+        if depth_m is None or K is None or depth_m[v, u] <= 0:
+            return tuple(float(b) for b in box)
+        win = (max(u - half, 0), max(v - half, 0), min(u + half, W), min(v + half, H))
+        plane = fit_support_plane(depth_m, K, win, self.config)
+        above, _ = _above(depth_m, K, plane, win, self.config)
+        if above is None or not above[v - win[1], u - win[0]]:
+            return tuple(float(b) for b in box)
+        _, lab = cv2.connectedComponents(above.astype(np.uint8), connectivity=4)
+        comp = lab == lab[v - win[1], u - win[0]]
+        b = mask_box(comp)
+        return (b[0] + win[0], b[1] + win[1], b[2] + win[0], b[3] + win[1])
+
+    # -- one frame
+    def segment(self, rgb: np.ndarray, box, depth_m: np.ndarray | None = None, K: np.ndarray | None = None,
+                exclude: np.ndarray | None = None) -> tuple[np.ndarray, SupportPlane | None]:
+        """Mask (H, W) bool of the object in ``box`` and the support plane it stands on."""
+        c = self.config
+        H, W = rgb.shape[:2]
+        box = (max(box[0] - c.box_margin_px, 0), max(box[1] - c.box_margin_px, 0),
+               min(box[2] + c.box_margin_px, W), min(box[3] + c.box_margin_px, H))
+        plane = fit_support_plane(depth_m, K, box, c, exclude) if depth_m is not None and K is not None else None
+        roi = _roi(box, (H, W), c.roi_margin_px)
+        x0, y0, x1, y1 = roi
+        labels = np.full((y1 - y0, x1 - x0), cv2.GC_BGD, np.uint8)
+        bx0, by0, bx1, by1 = (int(round(box[0])) - x0, int(round(box[1])) - y0,
+                              int(round(box[2])) - x0, int(round(box[3])) - y0)
+        inbox = np.zeros_like(labels, bool)
+        inbox[by0:by1, bx0:bx1] = True
+        labels[inbox] = cv2.GC_PR_FGD
+        above, support = _above(depth_m, K, plane, roi, c) if plane is not None else (None, None)
+        if above is not None:
+            labels[inbox & support] = cv2.GC_BGD
+            blob = _largest(above & inbox)
+            core = cv2.erode(blob.astype(np.uint8), _disk(c.erode_px)).astype(bool)
+            labels[core] = cv2.GC_FGD
+        if exclude is not None:
+            labels[exclude[y0:y1, x0:x1]] = cv2.GC_BGD
+        bgr = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
+        m = _grabcut(bgr, labels, c.grabcut_iters_first)
+        if m is None:
+            m = np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
+        if above is not None:
+            m &= above | ~(depth_m[y0:y1, x0:x1] > 0)
+            m = _keep_overlapping(m, _largest(above & inbox) if (above & inbox).any() else inbox)
+        m &= inbox
+        out = np.zeros((H, W), bool)
+        out[y0:y1, x0:x1] = m
+        return out, plane
+
+    # -- a video
+    def track(self, frames: Iterable[tuple[np.ndarray, np.ndarray | None]], prompts: Sequence[tuple[str, Prompt]],
+              K: np.ndarray | None, occluders: Callable[[int], np.ndarray | None] | None = None,
+              progress: Callable[[int], None] | None = None) -> list[ObjectTrack]:
+        """Masks of every prompted object in every frame.
+
+        ``frames`` yields (rgb, depth_m or None); ``prompts`` (name, Prompt) in segmentation
+        order; ``occluders(i)`` an (H, W) bool mask of what covers objects at frame i (the hand),
+        or None. Never raises for one bad frame: its problem goes into the track's messages.
+        """
+        c = self.config
+        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST) if c.flow else None
+        names = [n for n, _ in prompts]
+        tracks = {n: ObjectTrack(n, [], np.zeros(0), [], backend=self.name) for n in names}
+        scores: dict[str, list[float]] = {n: [] for n in names}
+        last: dict[str, np.ndarray | None] = {n: None for n in names}
+        planes: dict[str, SupportPlane | None] = {}
+        radius: dict[str, float | None] = {}
+        prev_gray = None
+        for i, (rgb, depth_m) in enumerate(frames):
+            H, W = rgb.shape[:2]
+            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            occ = occluders(i) if occluders is not None else None
+            if occ is not None and c.occluder_dilate_px:
+                occ = cv2.dilate(occ.astype(np.uint8), _disk(c.occluder_dilate_px)).astype(bool)
+            flow = None
+            if dis is not None and prev_gray is not None and any(m is not None for m in last.values()):
+                flow = dis.calc(gray, prev_gray, None)  # frame i -> i-1
+            taken = np.zeros((H, W), bool)
+            for name, prompt in prompts:
+                msg = ""
+                mask = None
+                try:
+                    if last[name] is None:
+                        if i == 0 or name not in planes:
+                            box = self.detect(rgb, prompt, depth_m, K)
+                            tracks[name].box = box
+                            excl = taken if occ is None else (taken | occ)
+                            mask, planes[name] = self.segment(rgb, box, depth_m, K, excl)
+                            if mask.sum() < c.min_area_px:
+                                msg = f"no object found at the prompt {prompt.to_json()}"
+                                mask = None
+                            else:
+                                radius[name] = _radius(mask, depth_m, K)
+                        else:
+                            msg = "lost: no mask since an earlier frame"
+                    else:
+                        mask, msg = self._step(rgb, depth_m, K, last[name], flow, planes.get(name),
+                                               taken if occ is None else taken | occ, radius.get(name))
+                except InputError as exc:
+                    msg = str(exc)
+                    mask = None
+                if mask is not None:
+                    taken |= mask
+                last[name] = mask if mask is not None else last[name]
+                tracks[name].masks.append(mask)
+                tracks[name].messages.append(msg)
+                scores[name].append(0.0 if mask is None else (0.5 if msg else 1.0))
+            prev_gray = gray
+            if progress is not None:
+                progress(i)
+        for n in names:
+            tracks[n].scores = np.asarray(scores[n])
+        return [tracks[n] for n in names]
+
+    def _step(self, rgb, depth_m, K, prev: np.ndarray, flow, plane, exclude,
+              radius: float | None = None) -> tuple[np.ndarray, str]:
+        c = self.config
+        H, W = rgb.shape[:2]
+        if flow is not None:
+            yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+            prior = cv2.remap(prev.astype(np.float32), xx + flow[..., 0], yy + flow[..., 1],
+                              cv2.INTER_LINEAR, borderValue=0) > 0.5
+            if prior.sum() < 0.3 * prev.sum():
+                prior = prev
+        else:
+            prior = prev
+        box = mask_box(prior)
+        if box is None:
+            return prev, "kept the last mask (carried mask empty)"
+        roi = _roi(box, (H, W), c.roi_margin_px)
+        x0, y0, x1, y1 = roi
+        p = prior[y0:y1, x0:x1]
+        labels = np.full(p.shape, cv2.GC_BGD, np.uint8)
+        band = cv2.dilate(p.astype(np.uint8), _disk(c.band_px)).astype(bool)
+        labels[band] = cv2.GC_PR_BGD
+        labels[p] = cv2.GC_PR_FGD
+        core = cv2.erode(p.astype(np.uint8), _disk(c.erode_px)).astype(bool)
+        labels[core] = cv2.GC_FGD
+        above, support = (_above(depth_m, K, plane, roi, c) if (plane is not None and depth_m is not None)
+                          else (None, None))
+        if support is not None:
+            labels[support] = cv2.GC_BGD
+        ex = exclude[y0:y1, x0:x1] if exclude is not None else None
+        if ex is not None:
+            labels[ex] = cv2.GC_BGD
+        far = None
+        if radius is not None and depth_m is not None and K is not None:
+            far = _outside_sphere(depth_m, K, roi, p, c.radius_margin * radius + c.radius_pad_m)
+            if far is not None:
+                labels[far] = cv2.GC_BGD
+                if above is not None:  # re-grow lost parts: above the support, near the object
+                    regrow = band & above & ~far & ~p
+                    if ex is not None:
+                        regrow &= ~ex
+                    labels[regrow] = cv2.GC_PR_FGD
+                    regrow_all = above & ~far & cv2.dilate(p.astype(np.uint8), _disk(c.erode_px)).astype(bool)
+                    if ex is not None:
+                        regrow_all &= ~ex
+        bgr = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
+        m = _grabcut(bgr, labels, c.grabcut_iters_track)
+        msg = ""
+        if m is None:
+            m = np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
+            msg = "segmentation failed: carried mask used"
+        if above is not None:
+            m &= above | ~(depth_m[y0:y1, x0:x1] > 0)
+        if ex is not None:
+            m &= ~ex
+        if far is not None:
+            m &= ~far
+            if c.geometric_union and above is not None:
+                m |= regrow_all
+        m = _keep_overlapping(m, p)
+        area, last_area = int(m.sum()), max(int(prev.sum()), 1)
+        if area < c.min_area_px or not (1 / c.area_jump <= area / last_area <= c.area_jump):
+            out = prior.copy()
+            if exclude is not None:
+                out &= ~exclude
+            return out, f"mask area jumped ({last_area} -> {area} px): carried mask used"
+        out = np.zeros((H, W), bool)
+        out[y0:y1, x0:x1] = m
+        return out, msg
+
+
+def _largest(mask: np.ndarray) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask.astype(bool)
+    return lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def _radius(mask: np.ndarray, depth_m: np.ndarray | None, K: np.ndarray | None) -> float | None:
+    """The object's 3D radius [m]: 95th percentile distance of its points from their median."""
+    if depth_m is None or K is None:
+        return None
+    ys, xs = np.nonzero(mask & (depth_m > 0))
+    if len(xs) < 20:
+        return None
+    P = _points(depth_m, K, ys, xs)
+    return float(np.percentile(np.linalg.norm(P - np.median(P, axis=0), axis=1), 95))
+
+
+def _outside_sphere(depth_m, K, roi, prior_roi: np.ndarray, R: float) -> np.ndarray | None:
+    """ROI pixels whose 3D point is farther than R from the carried mask's 3D centre (median)."""
+    x0, y0, x1, y1 = roi
+    d = depth_m[y0:y1, x0:x1]
+    valid = d > 0
+    sel = prior_roi & valid
+    if sel.sum() < 20:
+        return None
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    z = d.astype(np.float64)
+    P = np.stack([(xx - K[0, 2]) / K[0, 0] * z, (yy - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    centre = np.median(P[sel], axis=0)
+    return valid & (np.linalg.norm(P - centre, axis=-1) > R)

@@ -1,0 +1,333 @@
+"""The video-understanding stage: object masks and per-frame 3D hands of a demo.
+
+``understand(demo, config, prompts)`` runs the hand backend over every frame (then depth
+alignment, the paper's Eq. 1, and temporal handling) and the object backend over the video,
+and writes
+
+- ``<demo>/out/hands.npz``: ``keypoints_3d`` (F, 21, 3) [m] camera frame, NaN rows where no
+  hand; ``keypoints_2d`` (F, 21, 2) [px]; ``side`` (F,) 'right' / 'left' / ''; ``confidence``
+  (F,); ``valid`` (F,) bool; ``aligned`` (F,) bool; ``translation_before`` /
+  ``translation_after`` (F, 3) [m] (the keypoints' mean before / after depth alignment);
+  ``frame_ids`` (F,); optionally ``vertices`` (F, V, 3) + ``faces`` (mesh hands);
+- ``<demo>/out/masks/<object>/NNNNNN.png``: uint8, 255 = object (frames without a mask have no file);
+- ``<demo>/out/understand.json``: parameters, timings and every per-frame message.
+
+Bad input never loses the other frames: a frame without a hand, without depth, an object not
+found at its prompt, a prompt outside the image, an unreadable frame: each is a message of that
+frame in the result (``messages``), and the run goes on.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .demo_store import Demo, encode_png, write_bytes_atomic, write_json_atomic, write_npz_atomic
+from .errors import HRT1Error, InputError
+from .hands.align import AlignConfig, align_hand, occluder_mask
+from .hands.temporal import HandTrackResult, TemporalConfig, build_track
+from .hands.types import HandObservation
+from .objects.types import ObjectTrack, Prompt
+
+log = logging.getLogger(__name__)
+
+HANDS_FILE = "hands.npz"
+SUMMARY_FILE = "understand.json"
+HAND_BACKENDS = ("mediapipe", "hamer", "oracle")
+OBJECT_BACKENDS = ("classical", "hf", "oracle", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class UnderstandConfig:
+    hands: str = "mediapipe"  # mediapipe | hamer | oracle | none
+    objects: str = "classical"  # classical | hf | oracle | none
+    search_every: int = 4  # MediaPipe: while no hand is followed, the full tiled search every N frames
+    hamer_dir: str | None = None  # HaMeR results folder (default: found in the demo)
+    hand_occluders: bool = False  # give the hands' masks to the object stage as occluders
+    oracle_noise_px: float = 3.0
+    oracle_depth_bias: tuple[float, float] = (0.10, 0.25)
+    align: AlignConfig = dataclasses.field(default_factory=AlignConfig)
+    temporal: TemporalConfig = dataclasses.field(default_factory=TemporalConfig)
+
+    def __post_init__(self):
+        if self.hands not in HAND_BACKENDS + ("none",):
+            raise InputError(f"hands backend must be one of {', '.join(HAND_BACKENDS)} or none, got {self.hands!r}")
+        if self.objects not in OBJECT_BACKENDS:
+            raise InputError(f"objects backend must be one of {', '.join(OBJECT_BACKENDS)}, got {self.objects!r}")
+        if self.search_every < 1:
+            raise InputError(f"search_every must be >= 1, got {self.search_every}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class UnderstandResult:
+    frames: int
+    frame_ids: list[str]
+    hands: HandTrackResult | None
+    objects: list[ObjectTrack]
+    messages: list[dict]  # {"frame": i, "frame_id", "stage": "hands"|"objects:<name>"|"frame", "message"}
+    seconds: dict[str, float]
+    written: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    def summary(self) -> dict:
+        hands = None
+        if self.hands is not None:
+            hands = {"valid_frames": int(self.hands.valid.sum()), "aligned_frames": int(self.hands.aligned.sum()),
+                     "side": next((s for s in self.hands.side if s), "")}
+        return {"frames": self.frames, "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
+                "hands": hands,
+                "objects": {t.name: {"frames_with_mask": int(sum(m is not None for m in t.masks)),
+                                     "box": None if t.box is None else [round(float(b), 1) for b in t.box],
+                                     "backend": t.backend} for t in self.objects},
+                "messages": self.messages, "written": self.written}
+
+
+def prompts_from_meta(demo: Demo) -> dict[str, Prompt]:
+    """Prompts kept in meta.json: ``"prompts": {"<object>": [x0, y0, x1, y1] | [u, v] | {...}}``;
+    for a text-prompt backend the object names themselves (``objects``) are the texts."""
+    out: dict[str, Prompt] = {}
+    raw = demo.meta.extra.get("prompts") if isinstance(demo.meta.extra, Mapping) else None
+    if isinstance(raw, Mapping):
+        for name, value in raw.items():
+            out[str(name)] = Prompt.parse(value)
+    for role in ("manipulated", "secondary"):
+        name = demo.meta.objects.get(role)
+        if name and name not in out:
+            out[name] = Prompt(text=name)
+    return out
+
+
+def _read_frame(demo: Demo, i: int, messages: list[dict], need_depth: bool = True):
+    rgb = depth = None
+    try:
+        rgb = demo.rgb(i)
+    except HRT1Error as exc:
+        messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "frame", "message": str(exc)})
+        return None, None
+    if need_depth:
+        try:
+            depth = demo.depth_m(i)
+        except HRT1Error as exc:
+            messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "frame",
+                             "message": f"missing depth ({exc}): hands not aligned, objects from colour only"})
+            return rgb, None
+        if not (depth > 0).any():
+            messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "frame",
+                             "message": "missing depth (no readings in this frame): hands not aligned, "
+                                        "objects from colour only"})
+            depth = None
+    return rgb, depth
+
+
+def make_hand_source(demo: Demo, config: UnderstandConfig, truth=None):
+    """A callable (i, rgb, K) -> [HandObservation] for the configured backend."""
+    if config.hands == "mediapipe":
+        from .hands.mediapipe_backend import MediaPipeHands
+
+        est = MediaPipeHands()
+
+        def mp_source(i, rgb, K):
+            search = not est._last and (i % config.search_every == 0)
+            return est.estimate(rgb, K, search=search or bool(est._last))
+
+        return mp_source
+    if config.hands == "hamer":
+        from .hands.hamer import HamerResults, find_hamer_folder
+
+        folder = Path(config.hamer_dir) if config.hamer_dir else find_hamer_folder(demo.root)
+        if folder is None:
+            raise InputError(f"{demo.root}: no HaMeR results (out/hamer/model/NNNNNN.npz or hamer_out/); "
+                             "give the folder with --hamer-dir")
+        src = HamerResults(folder)
+        return lambda i, rgb, K: src.estimate_frame(demo.frame_ids[i], K)
+    if config.hands == "oracle":
+        from .hands.oracle import OracleConfig, OracleHands
+
+        if truth is None:
+            raise InputError(f"{demo.root}: the oracle hand backend needs the synthetic scene's truth "
+                             "(<scene>/truth next to the demo)")
+        orc = OracleHands(truth, OracleConfig(noise_px=config.oracle_noise_px,
+                                              depth_bias=tuple(config.oracle_depth_bias)))
+        return lambda i, rgb, K: orc.estimate_frame(i, K)
+    raise InputError(f"unknown hands backend {config.hands!r}")
+
+
+def find_truth(demo: Demo):
+    from .synth.truth import load_truth
+
+    p = demo.root.parent / "truth"
+    return load_truth(p) if (p / "truth.json").is_file() else None
+
+
+def understand(demo: Demo, config: UnderstandConfig | None = None, prompts: Mapping[str, Prompt] | None = None,
+               progress: Callable[[str, int, int], None] | None = None, write: bool = True,
+               frames: range | None = None) -> UnderstandResult:
+    """Run hands and objects over ``demo`` and (``write``) store the results (module docstring).
+
+    ``prompts``: object name -> Prompt, in segmentation order (the object that ends on top
+    first); default from meta.json. ``progress(stage, i, n)`` is called after each frame.
+    """
+    config = config or UnderstandConfig()
+    K = demo.K
+    idx = list(frames if frames is not None else range(demo.num_frames))
+    F = len(idx)
+    messages: list[dict] = []
+    seconds: dict[str, float] = {}
+    truth = find_truth(demo) if "oracle" in (config.hands, config.objects) else None
+
+    # ---- hands
+    hand_track = None
+    per_frame: list[list[HandObservation]] = [[] for _ in range(F)]
+    if config.hands != "none":
+        t0 = time.perf_counter()
+        source = make_hand_source(demo, config, truth)
+        t_det = t_align = 0.0
+        for k, i in enumerate(idx):
+            rgb, depth = _read_frame(demo, i, messages)
+            if rgb is not None:
+                ta = time.perf_counter()
+                try:
+                    obs = source(i, rgb, K)
+                except HRT1Error as exc:
+                    messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands", "message": str(exc)})
+                    obs = []
+                tb = time.perf_counter()
+                t_det += tb - ta
+                aligned = []
+                for o in obs:
+                    a = align_hand(o, depth, K, config.align)
+                    aligned.append(a)
+                    for note in a.notes:
+                        if not note.startswith("oracle"):
+                            messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands",
+                                             "message": note})
+                t_align += time.perf_counter() - tb
+                per_frame[k] = aligned
+                if not obs:
+                    messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands",
+                                     "message": "no hand found"})
+            if progress:
+                progress("hands", k, F)
+        hand_track = build_track(per_frame, demo.meta.hand_side if demo.has_meta else "", config.temporal)
+        for k, f in enumerate(hand_track.flags):
+            for flag in f:
+                if flag != "not_depth_aligned":
+                    messages.append({"frame": idx[k], "frame_id": demo.frame_ids[idx[k]], "stage": "hands",
+                                     "message": flag})
+        seconds["hands_detect"] = t_det
+        seconds["hands_align"] = t_align
+        seconds["hands"] = time.perf_counter() - t0
+
+    # ---- objects
+    tracks: list[ObjectTrack] = []
+    if config.objects != "none":
+        t0 = time.perf_counter()
+        prompts = dict(prompts) if prompts is not None else prompts_from_meta(demo)
+        if config.objects == "oracle":
+            from .objects.oracle import oracle_tracks
+
+            if truth is None:
+                raise InputError(f"{demo.root}: the oracle object backend needs the synthetic scene's truth")
+            tracks = oracle_tracks(truth, list(prompts) or truth.object_names)
+            tracks = [dataclasses.replace(t, masks=[t.masks[i] for i in idx], messages=[t.messages[i] for i in idx],
+                                          scores=t.scores[idx]) for t in tracks]
+        elif prompts:
+            tracks = _track_objects(demo, config, prompts, idx, hand_track, messages, progress)
+        else:
+            messages.append({"frame": None, "frame_id": None, "stage": "objects",
+                             "message": "no object prompts (give --prompt NAME=x0,y0,x1,y1 or 'prompts' in meta.json)"})
+        for t in tracks:
+            for k, m in enumerate(t.messages):
+                if m:
+                    messages.append({"frame": idx[k], "frame_id": demo.frame_ids[idx[k]], "stage": f"objects:{t.name}",
+                                     "message": m})
+        seconds["objects"] = time.perf_counter() - t0
+
+    result = UnderstandResult(F, [demo.frame_ids[i] for i in idx], hand_track, tracks, messages, seconds)
+    if write:
+        t0 = time.perf_counter()
+        write_results(demo, result, config)
+        seconds["write"] = time.perf_counter() - t0
+        write_json_atomic(demo.out_dir / SUMMARY_FILE, {"params": config.to_dict(), **result.summary()})
+    return result
+
+
+def _track_objects(demo, config, prompts, idx, hand_track, messages, progress) -> list[ObjectTrack]:
+    K = demo.K
+    items = list(prompts.items())
+    shape = demo.image_size
+    for name, p in items:
+        why = p.outside(shape)
+        if why:
+            messages.append({"frame": idx[0], "frame_id": demo.frame_ids[idx[0]], "stage": f"objects:{name}",
+                             "message": f"prompt outside the image: {why}"})
+
+    def frames():
+        for i in idx:
+            rgb, depth = _read_frame(demo, i, [], need_depth=True)
+            if rgb is None:
+                rgb = np.zeros(shape + (3,), np.uint8)
+            yield rgb, depth
+
+    occ = None
+    if config.hand_occluders and hand_track is not None:
+        from .hands.types import HandObservation as HO
+
+        def occ(k):
+            if not hand_track.valid[k]:
+                return None
+            o = HO(hand_track.keypoints_2d[k], hand_track.keypoints_3d[k], "", 1.0)
+            try:
+                depth = demo.depth_m(idx[k])
+            except HRT1Error:
+                return None
+            return occluder_mask(o, depth, K, config.align)
+
+    if config.objects == "classical":
+        from .objects.classical import ClassicalSegmenter
+
+        seg = ClassicalSegmenter()
+        return seg.track(frames(), items, K, occ,
+                         progress=(lambda k: progress("objects", k, len(idx))) if progress else None)
+    if config.objects == "hf":
+        raise InputError("the GroundingDINO + SAM2 (transformers) object backend is not written yet; "
+                         "use --objects classical (box / click prompts) or oracle")
+    raise InputError(f"unknown objects backend {config.objects!r}")
+
+
+def write_results(demo: Demo, result: UnderstandResult, config: UnderstandConfig) -> None:
+    out = demo.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    if result.hands is not None:
+        h = result.hands
+        arrays = dict(keypoints_3d=h.keypoints_3d.astype(np.float64), keypoints_2d=h.keypoints_2d.astype(np.float64),
+                      side=h.side.astype("U5"), confidence=h.confidence.astype(np.float64), valid=h.valid,
+                      aligned=h.aligned, translation_before=h.translation_before.astype(np.float64),
+                      translation_after=h.translation_after.astype(np.float64),
+                      frame_ids=np.array(result.frame_ids, dtype="U16"),
+                      flags=np.array([",".join(f) for f in h.flags], dtype="U128"),
+                      backend=np.array(config.hands))
+        if h.vertices is not None:
+            arrays["vertices"] = h.vertices.astype(np.float64)
+            if h.faces is not None:
+                arrays["faces"] = np.asarray(h.faces, dtype=np.int64)
+        write_npz_atomic(out / HANDS_FILE, **arrays)
+        result.written["hands"] = str(out / HANDS_FILE)
+    for t in result.objects:
+        d = demo.mask_dir(t.name)
+        d.mkdir(parents=True, exist_ok=True)
+        for fid, m in zip(result.frame_ids, t.masks):
+            p = d / f"{fid}.png"
+            if m is None:
+                if p.exists():
+                    p.unlink()  # a stale mask of an earlier run must not pass for this one's
+                continue
+            write_bytes_atomic(p, encode_png(m.astype(np.uint8) * 255))
+        result.written[f"masks:{t.name}"] = str(d)

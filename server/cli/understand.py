@@ -1,0 +1,111 @@
+"""``hrt1 understand DEMO``: object masks and per-frame 3D hands of a demo (the video stage).
+
+Writes ``DEMO/out/hands.npz`` (keypoints_3d (F, 21, 3) camera frame [m] with NaN rows where no
+hand, keypoints_2d, side, confidence, valid, aligned, translation_before / translation_after),
+``DEMO/out/masks/<object>/NNNNNN.png`` (255 = object) and ``DEMO/out/understand.json`` (timings
+and every per-frame message). Object prompts come from ``--prompt NAME=x0,y0,x1,y1`` (or
+``NAME=u,v`` for a click; repeat per object, the one that ends on top first) or from meta.json's
+``"prompts"``; ``--prompts-from-truth`` takes boxes from a synthetic scene's first-frame masks.
+Problems of single frames (no hand, missing depth, no object at the prompt) are reported per
+frame and never stop the run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("understand", help="object masks and per-frame 3D hands of a demo",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("demo", type=Path, help="demo folder")
+    p.add_argument("--hands", choices=("mediapipe", "hamer", "oracle", "none"), default="mediapipe",
+                   help="hand backend (default mediapipe)")
+    p.add_argument("--objects", choices=("classical", "hf", "oracle", "none"), default="classical",
+                   help="object backend (default classical)")
+    p.add_argument("--prompt", action="append", default=[], metavar="NAME=BOX",
+                   help="object prompt: NAME=x0,y0,x1,y1 (box) or NAME=u,v (click); repeatable")
+    p.add_argument("--prompts-from-truth", action="store_true",
+                   help="synthetic scene: boxes from the true first-frame masks (SCENE/truth)")
+    p.add_argument("--hamer-dir", type=Path, help="HaMeR results folder (NNNNNN.npz per frame)")
+    p.add_argument("--search-every", type=int, default=4,
+                   help="while no hand is followed, run the tiled hand search every N frames (default 4)")
+    p.add_argument("--hand-occluders", action="store_true", help="cut the hands' pixels out of object masks")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=run)
+
+
+def parse_prompts(values: list[str]) -> dict:
+    from pipeline.errors import InputError
+    from pipeline.objects.types import Prompt
+
+    out = {}
+    for v in values:
+        if "=" not in v:
+            raise InputError(f"--prompt: expected NAME=x0,y0,x1,y1 or NAME=u,v, got {v!r}")
+        name, val = v.split("=", 1)
+        out[name.strip()] = Prompt.parse(val)
+    return out
+
+
+def truth_prompts(demo) -> dict:
+    from pipeline.errors import InputError
+    from pipeline.objects.types import Prompt, mask_box
+    from pipeline.understand import find_truth
+
+    truth = find_truth(demo)
+    if truth is None:
+        raise InputError(f"--prompts-from-truth: no synthetic truth next to {demo.root}")
+    out = {}
+    for name in truth.object_names:  # manipulated first: it ends on top
+        b = mask_box(truth.mask("demo", 0, name))
+        if b is not None:
+            out[name] = Prompt(box=b)
+    return out
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from pipeline.demo_store import open_demo
+    from pipeline.understand import UnderstandConfig, understand
+
+    demo = open_demo(args.demo, check="structure")
+    config = UnderstandConfig(hands=args.hands, objects=args.objects, search_every=args.search_every,
+                              hamer_dir=str(args.hamer_dir) if args.hamer_dir else None,
+                              hand_occluders=args.hand_occluders)
+    prompts = parse_prompts(args.prompt) if args.prompt else (truth_prompts(demo) if args.prompts_from_truth else None)
+    bars: dict[str, tqdm] = {}
+
+    def progress(stage, i, n):
+        if stage not in bars:
+            bars[stage] = tqdm(total=n, desc=f"understand {stage}", unit="frame", file=sys.stderr, leave=False)
+        bars[stage].update(1)
+
+    try:
+        result = understand(demo, config, prompts, progress=progress)
+    finally:
+        for b in bars.values():
+            b.close()
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        h = summary["hands"]
+        if h is not None:
+            print(f"hands: {h['valid_frames']}/{result.frames} frames, {h['aligned_frames']} depth-aligned "
+                  f"-> {result.written.get('hands')}")
+        for name, o in summary["objects"].items():
+            print(f"{name}: masks on {o['frames_with_mask']}/{result.frames} frames -> {result.written.get('masks:' + name)}")
+        print("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["seconds"].items()))
+        shown = [m for m in result.messages if m["message"] != "no hand found"]
+        nohand = sum(m["message"] == "no hand found" for m in result.messages)
+        if nohand:
+            print(f"no hand found on {nohand} frames")
+        for m in shown[:20]:
+            print(f"  frame {m['frame_id']}: {m['stage']}: {m['message']}")
+        if len(shown) > 20:
+            print(f"  ... {len(shown) - 20} more messages in {demo.out_dir / 'understand.json'}")
+    return 0

@@ -1,0 +1,79 @@
+"""Objects: prompt parsing, classical segmentation + tracking against synthetic ground truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError
+from pipeline.objects import ClassicalSegmenter, Prompt, iou, mask_box
+
+
+@pytest.fixture(scope="module")
+def move_box(tmp_path_factory):
+    from pipeline.synth import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("objects") / "move_box"
+    generate("move_box", 2, out, SynthConfig(frames=50, live_frames=2))
+    return out
+
+
+def test_prompt_parsing():
+    assert Prompt.parse("10,20,30,40").box == (10, 20, 30, 40)
+    assert Prompt.parse([5, 6]).point == (5, 6)
+    assert Prompt.parse("red box").text == "red box"
+    assert Prompt.parse({"box": [1, 2, 3, 4]}).box == (1, 2, 3, 4)
+    with pytest.raises(InputError):
+        Prompt.parse([1, 2, 3])
+    with pytest.raises(InputError):
+        Prompt(box=(10, 10, 5, 20))
+    assert Prompt(box=(700, 10, 800, 50)).outside((480, 640))
+    assert Prompt(point=(10, 10)).outside((480, 640)) is None
+
+
+def test_default_masks_track_the_moved_box_with_iou_0_8(move_box):
+    """Mean IoU over every frame, including those where the hand covers part of the box."""
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(move_box), open_demo(move_box / "demo")
+    (name,) = truth.object_names
+    prompt = Prompt(box=mask_box(truth.mask("demo", 0, name)))
+    (track,) = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
+                                          [(name, prompt)], demo.K)
+    ious = np.array([iou(m, truth.mask("demo", i, name)) for i, m in enumerate(track.masks)])
+    occluded = truth.demo["occlusion"][:, 0] > 0.1
+    assert occluded.sum() >= 5  # the hand does cover the box in this demo
+    assert ious.mean() >= 0.8, ious.round(2)
+    assert ious[occluded].mean() >= 0.7
+
+
+def test_click_prompt_segments_the_object(move_box):
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(move_box), open_demo(move_box / "demo")
+    (name,) = truth.object_names
+    gt = truth.mask("demo", 0, name)
+    ys, xs = np.nonzero(gt)
+    seg = ClassicalSegmenter()
+    box = seg.detect(demo.rgb(0), Prompt(point=(float(np.median(xs)), float(np.median(ys)))), demo.depth_m(0), demo.K)
+    mask, plane = seg.segment(demo.rgb(0), box, demo.depth_m(0), demo.K)
+    assert plane is not None
+    assert iou(mask, gt) >= 0.8
+
+
+def test_bad_prompts_are_messages_not_crashes(move_box):
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(move_box), open_demo(move_box / "demo")
+    (name,) = truth.object_names
+    frames = [(demo.rgb(i), demo.depth_m(i) if i != 1 else None) for i in range(3)]  # frame 1 has no depth
+    good = Prompt(box=mask_box(truth.mask("demo", 0, name)))
+    tracks = ClassicalSegmenter().track(iter(frames), [(name, good), ("ghost", Prompt(box=(900, 10, 950, 60)))],
+                                        demo.K)
+    assert all(m is not None for m in tracks[0].masks)
+    assert all(m is None for m in tracks[1].masks)
+    assert "outside" in tracks[1].messages[0]
+    with pytest.raises(InputError, match="text"):
+        ClassicalSegmenter().detect(demo.rgb(0), Prompt(text="box"))
