@@ -8,13 +8,12 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .hand_keypoints import BONES
 
 # Distinct colours (RGB) for masks of successive objects.
 PALETTE = np.array([(255, 80, 80), (80, 160, 255), (90, 220, 110), (250, 200, 50), (200, 90, 240)], np.uint8)
 # MediaPipe hand: bones as (parent, child) keypoint pairs, coloured by finger.
-HAND_BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10),
-              (10, 11), (11, 12), (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17),
-              (17, 18), (18, 19), (19, 20)]
+HAND_BONES = BONES
 _FINGER_COLOURS = [(255, 255, 255), (255, 120, 0), (255, 230, 0), (0, 220, 0), (0, 160, 255), (220, 0, 255)]
 
 

@@ -33,22 +33,9 @@ from typing import Literal
 import numpy as np
 
 from ..geometry import invert, make_T
+from ..hand_keypoints import BONES, INDEX_TIP, KEYPOINT_NAMES, THUMB_TIP  # noqa: F401 (re-exported)
 from .primitives import Primitive, capsule_between
 
-KEYPOINT_NAMES: tuple[str, ...] = (
-    "wrist",
-    "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip",
-    "index_mcp", "index_pip", "index_dip", "index_tip",
-    "middle_mcp", "middle_pip", "middle_dip", "middle_tip",
-    "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
-    "pinky_mcp", "pinky_pip", "pinky_dip", "pinky_tip",
-)
-# MediaPipe's hand connections
-BONES: tuple[tuple[int, int], ...] = (
-    (0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11),
-    (11, 12), (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20),
-)
-THUMB_TIP, INDEX_TIP = 4, 8
 BACK_OF_HAND = (0, 5, 9, 13, 17)
 
 # rest geometry of a right hand in {h} [m] (adult, about the 50th percentile)
