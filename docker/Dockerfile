@@ -13,5 +13,9 @@ COPY server ./server
 COPY robot_bridge ./robot_bridge
 COPY webui ./webui
 RUN pip install --no-cache-dir .
+# the operator console: bound to all interfaces inside the container, so the token is required
+# everywhere (it is printed once and kept in /data/token); 8000 = web + API, 8080 = 3D view
+VOLUME /data
+EXPOSE 8000 8080
 ENTRYPOINT ["hrt1"]
-CMD ["--help"]
+CMD ["serve", "--host", "0.0.0.0", "--port", "8000", "--viser-port", "8080", "--data", "/data"]

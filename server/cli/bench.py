@@ -75,12 +75,16 @@ def _cpu_count() -> int:
 # name -> (help, module in server.cli or "" for this one, add-arguments function, run function).
 # The modules are imported only when their benchmark runs, so `hrt1 bench --help` stays fast.
 BENCHMARKS: dict[str, tuple[str, str, str, str]] = {
+    "align": ("relative object pose: features + depth + RANSAC + ICP on synthetic scenes, errors, flags, time",
+              "bench_align", "add_arguments", "run_bench_align"),
     "synth": ("render and write a synthetic demo (target: 100 frames in < 30 s)", "", "_synth_args", "_synth_run"),
     "plan": ("trajectory planning: hrt1 vs ik vs paper, side by side", "bench_plan", "bench_args", "bench_run"),
     "transfer": ("hand-to-gripper transfer: ugcs vs baseline vs the paper's setting", "bench_transfer",
                  "add_arguments", "run_bench_transfer"),
     "bridge": ("robot bridge on loopback: camera fps, command latency, tracking, heartbeat stop",
                "bench_bridge", "add_arguments", "run_bench_bridge"),
+    "console": ("operator console: read p99 under 20 clients during a job, overlay time, idle RSS",
+                "bench_console", "add_arguments", "run_bench_console"),
     "understand": ("video understanding: masks and hands on a synthetic demo", "bench_understand",
                    "add_arguments", "run_bench_understand"),
 }

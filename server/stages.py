@@ -1,0 +1,431 @@
+"""The job kinds: one explicit registry of the pipeline stages the console runs as jobs.
+
+Each kind runs inside a job worker process (:mod:`server.job_runner`), never in the server:
+``run(ctx)`` gets a :class:`JobContext` (paths, inputs, parameters, ``progress()``, ``log()``)
+and returns a JSON-able result. A stage whose pipeline module is not installed yet is still
+listed (``installed: false``) and its jobs fail with :class:`StageNotInstalled` saying which
+module is missing.
+
+Frames (DESIGN.md §3): ``T_ce`` gripper in the camera, ``T_bc`` camera in base_link, ``ΔT`` the
+object's relative motion demo -> live in camera coordinates (``T_co^live = ΔT · T_co^demo``).
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib.util
+import io
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import HRT1Error, InputError
+
+
+class StageNotInstalled(HRT1Error):
+    """A job kind whose pipeline module is not part of this installation (yet)."""
+
+
+@dataclasses.dataclass
+class JobContext:
+    job_id: str
+    kind: str
+    data: Path  # the console's data dir
+    inputs: dict[str, Any]
+    params: dict[str, Any]
+    progress: Callable[[float, str], None]
+    log: Callable[[str], None]
+
+    def demo_path(self, key: str = "demo") -> Path:
+        name = self.inputs.get(key)
+        if not name:
+            raise InputError(f"job {self.kind}: input {key!r} is missing")
+        return self.data / "demos" / name
+
+    def execution_dir(self) -> Path:
+        ex = self.inputs.get("execution")
+        if not ex:
+            raise InputError(f"job {self.kind}: input 'execution' is missing")
+        d = self.data / "executions" / ex
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+
+@dataclasses.dataclass(frozen=True)
+class JobKind:
+    name: str
+    title: str
+    requires: tuple[str, ...]  # python modules that must be importable
+    run: Callable[[JobContext], dict]
+    inputs: tuple[str, ...]  # required input keys
+    defaults: dict = dataclasses.field(default_factory=dict)  # parameter defaults
+
+    def missing(self) -> list[str]:
+        return [m for m in self.requires if importlib.util.find_spec(m) is None]
+
+    @property
+    def installed(self) -> bool:
+        try:
+            return not self.missing()
+        except (ImportError, ValueError):
+            return False
+
+    def describe(self) -> dict:
+        return {"kind": self.name, "title": self.title, "installed": self.installed,
+                "missing": self.missing(), "inputs": list(self.inputs), "defaults": self.defaults}
+
+
+def _cli(argv: list[str], ctx: JobContext) -> str:
+    """Run an ``hrt1`` verb in this (job) process; its stdout is returned and logged."""
+    from server.cli import main
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(argv)
+    out = buf.getvalue()
+    for line in out.splitlines()[-40:]:
+        ctx.log(line)
+    if rc:
+        raise HRT1Error(f"hrt1 {' '.join(argv[:1])} failed (exit {rc}); see the job log")
+    return out
+
+
+def _last_json(text: str) -> dict:
+    for line in reversed(text.strip().splitlines()):
+        line = line.strip()
+        if line.startswith("{"):
+            return json.loads(line)
+    raise HRT1Error("the stage printed no JSON summary")
+
+
+# ----------------------------------------------------------------------------- understand
+
+def run_understand(ctx: JobContext) -> dict:
+    from pipeline.demo_store import open_demo
+    from pipeline.objects.types import Prompt
+    from pipeline.understand import UnderstandConfig, understand
+
+    demo = open_demo(ctx.demo_path().resolve(), check="structure")
+    p = ctx.params
+    synthetic = truth_dir_for(ctx.data, ctx.inputs["demo"]) is not None
+    # a synthetic hand is no MediaPipe hand: the oracle backend (truth + HaMeR-like errors) stands in
+    config = UnderstandConfig(hands=p.get("hands", "oracle" if synthetic else "mediapipe"), objects=p.get("objects", "classical"),
+                              search_every=int(p.get("search_every", 4)))
+    prompts = None
+    if p.get("prompts"):
+        prompts = {str(k): Prompt.parse(",".join(str(x) for x in v) if isinstance(v, (list, tuple)) else str(v))
+                   for k, v in p["prompts"].items()}
+    counts: dict[str, int] = {}
+
+    def progress(stage: str, i: int, n: int) -> None:
+        counts[stage] = counts.get(stage, 0) + 1
+        ctx.progress(0.05 + 0.9 * min(1.0, counts[stage] / max(n, 1)), f"{stage}: frame {counts[stage]}/{n}")
+
+    ctx.progress(0.02, f"understanding {demo.num_frames} frames (hands {config.hands}, objects {config.objects})")
+    result = understand(demo, config, prompts, progress=progress)
+    summary = result.summary()
+    for m in result.messages[:20]:
+        ctx.log(f"frame {m.get('frame_id')}: {m.get('stage')}: {m.get('message')}")
+    return {"summary": summary, "hands": (demo.out_dir / "hands.npz").is_file(), "masks": demo.mask_objects()}
+
+
+# ----------------------------------------------------------------------------- transfer
+
+def truth_dir_for(data: Path, demo: str) -> Path | None:
+    """A synthetic scene's ground truth: ``truth/`` beside the (resolved) demo folder, as
+    ``hrt1 synth`` writes a scene (the console keeps scenes in DATA/scenes/<name>/)."""
+    d = (data / "demos" / demo).resolve().parent / "truth"
+    return d if (d / "truth.json").is_file() else None
+
+
+def run_transfer(ctx: JobContext) -> dict:
+    from pipeline.demo_store import open_demo
+    from pipeline.grasp import hands_from_truth, load_hands_npz, transfer, transfer_baseline, write_transfer
+    from pipeline.grasp.io import HANDS_FILE, transfer_params
+    from server.cli.transfer import build_config
+
+    demo = open_demo(ctx.demo_path(), check="structure")
+    source = ctx.params.get("hands", "auto")
+    hands_file = demo.out_dir / HANDS_FILE
+    truth = truth_dir_for(ctx.data, ctx.inputs["demo"])
+    if source == "auto":
+        source = "understand" if hands_file.is_file() else ("truth" if truth is not None else "understand")
+    ctx.progress(0.1, f"loading hands ({source})")
+    if source == "truth":
+        if truth is None:
+            raise InputError(f"demo {ctx.inputs['demo']!r} has no synthetic ground truth; use hands=understand")
+        hands = hands_from_truth(truth)
+    elif source == "understand":
+        if not hands_file.is_file():
+            raise InputError(f"{hands_file}: missing: run the 'understand' job on this demo first")
+        hands = load_hands_npz(hands_file)
+    else:
+        raise InputError(f"hands must be 'auto', 'understand' or 'truth', got {source!r}")
+    if hands.num_frames != demo.num_frames:
+        raise InputError(f"{hands.source}: {hands.num_frames} hand frames but the demo has {demo.num_frames}")
+    ns = type("A", (), {"paper": bool(ctx.params.get("paper", False)), "particles": ctx.params.get("particles"),
+                        "steps": ctx.params.get("steps"), "smooth": ctx.params.get("smooth"),
+                        "no_mesh": bool(ctx.params.get("no_mesh", False))})
+    config = build_config(ns)
+    method = ctx.params.get("method", "ugcs")
+    fn = transfer if method == "ugcs" else transfer_baseline
+    ctx.progress(0.2, f"fitting the gripper to {hands.num_frames} hand frames ({method})")
+    result = fn(hands, config, demo.meta.grasp_frame, demo.meta.release_frame)
+    ctx.progress(0.9, "writing out/transfer")
+    params = transfer_params(config, str(Path(hands.source).resolve()) if hands.source else "", method)
+    out = write_transfer(demo, result, params)
+    summary = result.summary()
+    summary["key"] = out.name
+    summary["hands_source"] = source
+    return summary
+
+
+# ----------------------------------------------------------------------------- align
+
+ALIGN_FLAG_SCORE = 0.5  # poses scored below this are flagged for the operator
+
+
+def run_align(ctx: JobContext) -> dict:
+    obj = ctx.inputs.get("object")
+    if not obj:
+        raise InputError("align: input 'object' is missing")
+    source = ctx.params.get("source", "auto")
+    truth = truth_dir_for(ctx.data, ctx.inputs["demo"])
+    if source == "auto":
+        source = "align" if importlib.util.find_spec("pipeline.align") else ("truth" if truth else "align")
+    ctx.progress(0.1, f"aligning {obj} ({source})")
+    if source == "truth":
+        if truth is None:
+            raise InputError(f"demo {ctx.inputs['demo']!r} has no synthetic ground truth; use source=align")
+        info = json.loads((truth / "truth.json").read_text())
+        live_truth = truth_dir_for(ctx.data, ctx.inputs["live"])
+        if live_truth is None or live_truth.resolve() != truth.resolve():
+            raise InputError(f"the ground truth of {ctx.inputs['demo']!r} is not the live frames "
+                             f"{ctx.inputs.get('live')!r}' scene")
+        if obj not in info["delta_T"]:
+            raise InputError(f"object {obj!r} not in the scene ({sorted(info['delta_T'])})")
+        dT = np.asarray(info["delta_T"][obj], float)
+        return {"object": obj, "delta_T": dT.tolist(), "score": 1.0, "flagged": False,
+                "source": "truth (synthetic ground truth)"}
+    if importlib.util.find_spec("pipeline.align") is None:
+        raise StageNotInstalled("stage 'align' is not installed (module pipeline.align is missing)")
+    from pipeline.align import AlignConfig, RGBDFrame, relative_pose
+    from pipeline.demo_store import open_demo
+    from pipeline.geometry import invert
+
+    demo = open_demo(ctx.demo_path(), check="structure")
+    live = open_demo(ctx.demo_path("live"), check="structure")
+    M, N = int(ctx.params.get("demo_frames", 10)), int(ctx.params.get("live_frames", 5))
+    last = demo.meta.grasp_frame if demo.meta.grasp_frame is not None else demo.num_frames - 1
+    d_idx = sorted(set(np.linspace(0, max(0, last - 1), M).round().astype(int).tolist()))
+    l_idx = sorted(set(np.linspace(0, live.num_frames - 1, min(N, live.num_frames)).round().astype(int).tolist()))
+
+    def frames(d, idx):
+        T0 = invert(d.T_bc(idx[0]))
+        fr, ms = [], []
+        for i in idx:
+            m = d.mask(obj, i)
+            if m is None:
+                continue
+            fr.append(RGBDFrame(d.rgb(i), d.depth_m(i), T0 @ d.T_bc(i)))
+            ms.append(m)
+        if not fr:
+            raise InputError(f"{d.root}: no masks of {obj!r} on the frames used for alignment "
+                             f"(run 'understand' on it first)")
+        return fr, ms
+
+    df, dm = frames(demo, d_idx)
+    lf, lm = frames(live, l_idx)
+    ctx.progress(0.3, f"aligning {obj}: {len(df)} demo x {len(lf)} live frames")
+    rp = relative_pose(df, dm, lf, lm, demo.K, AlignConfig())
+    return {"object": obj, "delta_T": np.asarray(rp.T_delta).tolist(), "score": float(rp.score),
+            "flagged": bool(rp.flagged), "source": f"align ({rp.estimator})", "time_s": rp.time_s}
+
+
+# ----------------------------------------------------------------------------- reference + planning
+
+def blend_weights(n: int, grasp: int | None, release: int | None) -> np.ndarray:
+    """Weight of the secondary object's ΔT per demo frame: 0 until the grasp, a Gaussian CDF ramp
+    between grasp and release (σ = span / 4), 1 after the release (the dual-object blend)."""
+    from math import erf, sqrt
+
+    if grasp is None or release is None or release <= grasp:
+        return np.zeros(n)
+    mid, sigma = 0.5 * (grasp + release), (release - grasp) / 4.0
+    i = np.arange(n, dtype=float)
+    w = np.array([0.5 * (1 + erf((x - mid) / (sigma * sqrt(2)))) for x in i])
+    w[: grasp + 1] = 0.0
+    w[release:] = 1.0
+    return w
+
+
+def live_reference(T_ce_demo: np.ndarray, ok: np.ndarray, T_bc_live: np.ndarray, dT_primary: np.ndarray,
+                   dT_secondary: np.ndarray | None, grasp: int | None, release: int | None):
+    """(T_be (T, 4, 4) in the live base frame, demo frame index per row)."""
+    from pipeline.geometry import slerp_T
+
+    idx = np.flatnonzero(ok)
+    w = blend_weights(len(T_ce_demo), grasp, release) if dT_secondary is not None else np.zeros(len(T_ce_demo))
+    T = []
+    for i in idx:
+        dT = dT_primary if w[i] <= 0 else (dT_secondary if w[i] >= 1 else slerp_T(dT_primary, dT_secondary, w[i]))
+        T.append(T_bc_live @ dT @ T_ce_demo[i])
+    return np.asarray(T), idx
+
+
+def live_points_b(live_root: Path, stride: int = 6, voxel: float = 0.02, exclude: tuple[str, ...] = ()) -> np.ndarray:
+    """Live frame 0 as a point cloud in base_link [m], voxel-subsampled (the planner's obstacles)."""
+    from pipeline.demo_store import open_demo
+
+    live = open_demo(live_root, check="structure")
+    d = live.depth_m(0)
+    keep = d > 0
+    for obj in exclude:
+        m = live.mask(obj, 0)
+        if m is not None:
+            keep &= ~m
+    K = live.K
+    v, u = np.mgrid[0:d.shape[0]:stride, 0:d.shape[1]:stride]
+    z = d[v, u]
+    sel = keep[v, u] & (z > 0.2) & (z < 3.0)
+    u, v, z = u[sel], v[sel], z[sel]
+    p_c = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    T = live.T_bc(0)
+    p_b = p_c @ T[:3, :3].T + T[:3, 3]
+    p_b = p_b[p_b[:, 2] > 0.05]  # the floor is no obstacle
+    if len(p_b) == 0:
+        return p_b
+    _, first = np.unique(np.floor(p_b / voxel).astype(np.int64), axis=0, return_index=True)
+    return p_b[np.sort(first)]
+
+
+def _write_plan(path: Path, plan) -> dict:
+    from pipeline.demo_store import write_json_atomic
+
+    data = plan.to_json()
+    write_json_atomic(path, data)
+    return data
+
+
+def run_plan_base(ctx: JobContext) -> dict:
+    """Reference from the approved ΔT of each object, then Stage I (base) + Stage II + TOPP-RA."""
+    from pipeline.demo_store import open_demo, write_npz_atomic
+    from pipeline.grasp import read_transfer
+    from pipeline.planning import PlanRequest, plan, planning_robot
+
+    inp = ctx.inputs
+    exdir = ctx.execution_dir()
+    ctx.progress(0.05, "building the live reference from the approved poses")
+    tr = read_transfer(ctx.demo_path(), inp.get("transfer_key"))
+    live = open_demo(ctx.demo_path("live"), check="structure")
+    T_bc = live.T_bc(0)
+    deltas = {k: np.asarray(v, float) for k, v in inp["deltas"].items()}
+    primary = inp["primary"]
+    secondary = inp.get("secondary")
+    g = int(tr["grasp_frame"]) if int(tr["grasp_frame"]) >= 0 else None
+    r = int(tr["release_frame"]) if int(tr["release_frame"]) >= 0 else None
+    T_be, idx = live_reference(tr["T_ce"], tr["ok"].astype(bool), T_bc, deltas[primary],
+                               deltas.get(secondary) if secondary else None, g, r)
+    if len(T_be) < 2:
+        raise InputError("the transfer has fewer than 2 usable gripper poses; rerun transfer")
+    points = live_points_b(ctx.demo_path("live"), exclude=tuple(k for k in (primary,) if k)) \
+        if ctx.params.get("collision", True) else None
+    gi = int(np.searchsorted(idx, g)) if g is not None else None
+    ri = int(np.searchsorted(idx, r)) if r is not None else None
+    gi = None if gi is not None and gi >= len(idx) else gi
+    ri = None if ri is not None and ri >= len(idx) else ri
+    torso = float(inp.get("torso", 0.0))
+    q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
+    write_npz_atomic(exdir / "reference.npz", T_be=T_be, demo_index=idx, points_b=points if points is not None
+                     else np.zeros((0, 3)), torso_lift=np.float64(torso),
+                     grasp_index=np.int64(-1 if gi is None else gi), release_index=np.int64(-1 if ri is None else ri))
+    ctx.progress(0.2, f"Stage I: base pose with {len(T_be)} waypoints")
+    robot = planning_robot(round(torso, 6))
+    req = PlanRequest.build(T_be, points_b=points if points is not None and len(points) else None, q_start=q_start,
+                            torso_lift=torso, grasp_index=gi, release_index=ri, lower=robot.lower, upper=robot.upper)
+    t0 = time.perf_counter()
+    res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=False)
+    data = _write_plan(exdir / "plan_stage1.json", res)
+    ctx.progress(1.0, "base optimized")
+    return {"base": data["base"], "plan": "plan_stage1.json", "seconds": time.perf_counter() - t0,
+            "waypoints": len(T_be), "metrics": data["metrics"], "solver": data["solver"],
+            "points": 0 if points is None else int(len(points))}
+
+
+def run_plan_joints(ctx: JobContext) -> dict:
+    """Stage II in the base frame reached after the base motion (T_b'b from odometry)."""
+    from pipeline.planning import PlanRequest, plan, planning_robot
+
+    inp = ctx.inputs
+    exdir = ctx.execution_dir()
+    with np.load(exdir / "reference.npz") as z:
+        ref = {k: z[k] for k in z.files}
+    T_nb = np.asarray(inp["T_new_old"], float)  # old base in the new base frame
+    T_be = T_nb[None] @ ref["T_be"]
+    P = ref["points_b"]
+    P = P @ T_nb[:3, :3].T + T_nb[:3, 3] if len(P) else None
+    torso = float(inp.get("torso", float(ref["torso_lift"])))
+    gi, ri = int(ref["grasp_index"]), int(ref["release_index"])
+    robot = planning_robot(round(torso, 6))
+    q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
+    req = PlanRequest.build(T_be, points_b=P, q_start=q_start, torso_lift=torso, grasp_index=None if gi < 0 else gi,
+                            release_index=None if ri < 0 else ri, lower=robot.lower, upper=robot.upper)
+    ctx.progress(0.2, f"Stage II: joint trajectory over {len(T_be)} waypoints")
+    t0 = time.perf_counter()
+    res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=True)
+    data = _write_plan(exdir / "plan_stage2.json", res)
+    ctx.progress(1.0, "trajectory optimized")
+    s = data["solver"]
+    checks = {"status": s["status"], "limits_ok": max(s["timed_max_ratios"]) <= 1.02,  # the robot accepts 2 % over
+              "collision_ok": s["min_clearance_m"] is None or s["min_clearance_m"] > -1e-3}
+    return {"plan": "plan_stage2.json", "seconds": time.perf_counter() - t0, "metrics": data["metrics"],
+            "solver": s, "duration_s": data["timed"]["t"][-1], "checks": checks,
+            "passed": bool(checks["limits_ok"] and checks["collision_ok"])}
+
+
+# ----------------------------------------------------------------------------- import
+
+def run_import_bag(ctx: JobContext) -> dict:
+    from pipeline.bag_import import BagImportConfig, import_bag
+
+    bag = Path(ctx.inputs["bag"])
+    out = ctx.data / "demos" / ctx.inputs["name"]
+    cfg_fields = {f.name for f in dataclasses.fields(BagImportConfig)}
+    cfg = BagImportConfig(**{k: v for k, v in ctx.params.items() if k in cfg_fields})
+    ctx.progress(0.05, f"reading {bag.name}")
+    report = import_bag(bag, out, cfg, progress=lambda d, n: ctx.progress(0.1 + 0.85 * d / max(n, 1),
+                                                                          f"frame {d}/{n}"))
+    return {"demo": ctx.inputs["name"], "report": dataclasses.asdict(report) if dataclasses.is_dataclass(report)
+            else str(report)}
+
+
+def run_selftest(ctx: JobContext) -> dict:
+    """A diagnostic job: ``seconds`` of progress, optionally writing one file into the demo's out/."""
+    n = max(1, round(float(ctx.params.get("seconds", 1.0)) / 0.1))
+    for i in range(n):
+        time.sleep(0.1)
+        ctx.progress((i + 1) / n, f"step {i + 1}/{n}")
+    return {"steps": n}
+
+
+# ----------------------------------------------------------------------------- registry
+
+KINDS: dict[str, JobKind] = {k.name: k for k in (
+    JobKind("understand", "objects + hands on every demo frame (out/hands.npz, out/masks/)",
+            ("pipeline.understand",), run_understand, ("demo",)),
+    JobKind("transfer", "hand -> Fetch gripper trajectory (UGCS)", ("pipeline.grasp",), run_transfer, ("demo",),
+            {"method": "ugcs", "hands": "auto"}),
+    JobKind("align", "relative pose demo -> live of one object", (), run_align, ("demo", "live", "object"),
+            {"source": "auto"}),
+    JobKind("plan_base", "live reference + Stage I base pose (+ Stage II check)", ("pipeline.planning",),
+            run_plan_base, ("demo", "live", "execution", "deltas", "primary"), {"method": "hrt1"}),
+    JobKind("plan_joints", "Stage II joint trajectory + TOPP-RA after the base motion", ("pipeline.planning",),
+            run_plan_joints, ("execution", "T_new_old"), {"method": "hrt1"}),
+    JobKind("import_bag", "import a ROS bag into a demo", ("pipeline.bag_import", "rosbags"), run_import_bag,
+            ("bag", "name")),
+    JobKind("selftest", "diagnostic: progress for a few seconds", (), run_selftest, ()),
+)}
