@@ -83,7 +83,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import invert, make_T, planar_T, rot_z
+from ..geometry import invert, make_T, planar_T, rot_z, so3_exp
 from . import camera as cam
 from .depth_noise import KinectNoise
 from .hand import BONES, KEYPOINT_NAMES, HandModel, gripper_pose_from_keypoints
@@ -114,6 +114,26 @@ _S_TASK, _S_TEX, _S_NOISE_DEMO, _S_NOISE_LIVE, _S_WORLD = 1, 2, 3, 4, 5
 
 
 @dataclasses.dataclass(frozen=True)
+class LivePlacement:
+    """Wider live placements (the alignment benchmark): each object is moved up to ``max_shift``
+    on the table from where it stood in the demo (world frame, uniform in the disc), turned by up
+    to ``max_yaw`` about the vertical and tilted by up to ``max_tilt`` about a random horizontal
+    axis (then raised so that its footprint's lowest corner touches the table). It must end up
+    in front of the live robot (x in ``x_range``, |y| <= ``y_max`` in the live base frame) and
+    clear of the other objects. ``None`` in :class:`SynthConfig` keeps the default placement."""
+
+    max_shift: float = 0.5  # [m]
+    max_yaw: float = float(np.deg2rad(90.0))  # [rad]
+    max_tilt: float = float(np.deg2rad(20.0))  # [rad]
+    x_range: tuple[float, float] = (0.55, 0.95)  # [m] live base frame
+    y_max: float = 0.30  # [m]
+
+    def __post_init__(self):
+        if not (self.max_shift >= 0 and self.max_yaw >= 0 and 0 <= self.max_tilt < np.pi / 2):
+            raise InputError(f"LivePlacement: shift, yaw >= 0 and tilt in [0, 90 deg) expected, got {self}")
+
+
+@dataclasses.dataclass(frozen=True)
 class SynthConfig:
     frames: int = DEFAULT_FRAMES
     live_frames: int = DEFAULT_LIVE_FRAMES
@@ -124,6 +144,7 @@ class SynthConfig:
     jpeg_quality: int = 95
     rgb_noise: float = 0.008  # std of the colour sensor noise (0..1 scale)
     noise: KinectNoise = dataclasses.field(default_factory=KinectNoise)
+    live_placement: LivePlacement | None = None  # None: the default live placement
 
     def __post_init__(self):
         if self.frames < MIN_FRAMES:
@@ -321,8 +342,9 @@ def _on_table(T_b: np.ndarray, T_wb: np.ndarray, table: Table) -> np.ndarray:
     return T
 
 
-def _sample_live(rng, T_wb_demo, table: Table, objects, T_wo0):
-    """Robot base moved 0.1-0.4 m and turned 5-20 deg; objects placed elsewhere on the table."""
+def _sample_live(rng, T_wb_demo, table: Table, objects, T_wo0, placement: LivePlacement | None = None):
+    """Robot base moved 0.1-0.4 m and turned 5-20 deg; objects placed elsewhere on the table
+    (by :func:`_place_live_objects`, or by :func:`_place_live_wide` with a ``placement``)."""
     for _ in range(200):
         d = rng.uniform(0.10, 0.40)
         ang = rng.uniform(-np.pi, np.pi)
@@ -333,7 +355,10 @@ def _sample_live(rng, T_wb_demo, table: Table, objects, T_wo0):
             continue
         if abs(np.arctan2(T_wb[1, 0], T_wb[0, 0])) > np.deg2rad(25):
             continue
-        placed = _place_live_objects(rng, T_wb, table, objects, T_wo0)
+        if placement is None:
+            placed = _place_live_objects(rng, T_wb, table, objects, T_wo0)
+        else:
+            placed = _place_live_wide(rng, T_wb, table, objects, T_wo0, placement)
         if placed is not None:
             return T_wb, placed
     raise InputError("could not place the live robot base and objects")  # pragma: no cover
@@ -356,6 +381,38 @@ def _place_live_objects(rng, T_wb, table: Table, objects, T_wo0):
                    for j, P in enumerate(placed)):
                 continue
             placed.append(T)
+            break
+        else:
+            return None
+    return placed
+
+
+def _place_live_wide(rng, T_wb, table: Table, objects, T_wo0, pl: LivePlacement):
+    """Objects moved / turned / tilted from their demo poses as :class:`LivePlacement` says."""
+    placed: list[np.ndarray] = []
+    T_bw = invert(T_wb)
+    for k, obj in enumerate(objects):
+        for _ in range(300):
+            r = pl.max_shift * np.sqrt(rng.uniform())
+            a = rng.uniform(-np.pi, np.pi)
+            dyaw = rng.uniform(-pl.max_yaw, pl.max_yaw)
+            tilt, tilt_dir = rng.uniform(0.0, pl.max_tilt), rng.uniform(-np.pi, np.pi)
+            xy = T_wo0[k][:2, 3] + r * np.array([np.cos(a), np.sin(a)])
+            p_b = T_bw[:3, :3] @ np.array([xy[0], xy[1], table.height]) + T_bw[:3, 3]
+            if not (pl.x_range[0] <= p_b[0] <= pl.x_range[1] and abs(p_b[1]) <= pl.y_max):
+                continue
+            if not table.contains(np.array([xy[0], xy[1], 0.0]), obj.footprint + 0.01):
+                continue
+            if any(np.linalg.norm(xy - P[:2, 3]) < obj.footprint + objects[j].footprint + 0.04
+                   for j, P in enumerate(placed)):
+                continue
+            axis = np.array([np.cos(tilt_dir), np.sin(tilt_dir), 0.0])
+            R_tilt = so3_exp(tilt * axis)
+            R = R_tilt @ rot_z(dyaw) @ T_wo0[k][:3, :3]
+            hx, hy = obj.half_xy
+            corners = np.array([[sx * hx, sy * hy, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+            lift = max(0.0, float(-(corners @ R.T)[:, 2].min()))
+            placed.append(make_T(R, [xy[0], xy[1], table.height + lift]))
             break
         else:
             return None
@@ -422,7 +479,7 @@ def plan_scene(task: str, seed: int, config: SynthConfig = SynthConfig()) -> Sce
     # live scene
     rng_w = np.random.default_rng([seed, _S_WORLD])
     T_wo0 = [T_w_o1] + ([T_w_o2] if T_w_o2 is not None else [])
-    T_wb_live, T_wo_live = _sample_live(rng_w, T_wb, table, objs, T_wo0)
+    T_wb_live, T_wo_live = _sample_live(rng_w, T_wb, table, objs, T_wo0, config.live_placement)
     look_w = np.mean([T[:3, 3] for T in T_wo_live], axis=0) + np.array([0.0, 0.0, 0.03])
     look_b = invert(T_wb_live)[:3, :3] @ look_w + invert(T_wb_live)[:3, 3]
     pan_l, tilt_l, T_bc_live = cam.point_head_at(robot, torso, look_b)

@@ -1,0 +1,367 @@
+"""The relative object pose ΔT from M demo frames and N live frames (the default estimator).
+
+Steps, for one object (frames and ΔT as in :mod:`.types`):
+
+1. **Features** (:mod:`.features`): SIFT keypoints inside each frame's mask, lifted to 3D in the
+   set's reference camera with the depth; the masked clouds.
+2. **Pairs**: for each of the M x N (demo i, live j) pairs, descriptor matches by Lowe's ratio
+   test (nearest / second nearest < ``ratio``), then RANSAC (:mod:`.ransac`) on the 3D-3D
+   matches: one hypothesis T_ij per pair with at least ``min_inliers`` inliers.
+3. **Combine**: the matches of all pairs are pooled (the object is static within each set, so
+   every pair sees the same ΔT); each pair's hypothesis is scored by its MSAC cost on the
+   pool, the best one wins, and Kabsch on all its pooled inliers gives the feature pose
+   T_feat. Pairs whose own hypothesis lies within 5° / 2 cm of it "agree"; the best
+   hypothesis that disagrees (more than 10° or 3 cm away) measures ambiguity.
+4. **ICP** (:mod:`.icp`): anchored point-to-plane ICP of the merged demo cloud onto the merged
+   live cloud, started at T_feat.
+5. **Score** (:mod:`.score`): a logistic model of inlier counts, residuals, agreement,
+   ambiguity and the ICP fit, calibrated on the alignment benchmark, and the flag.
+
+Bad input raises :class:`~.types.AlignmentError` (``BAD_INPUT``, ``NOT_VISIBLE``,
+``TOO_FEW_DEPTH``, ``TOO_FEW_MATCHES``, ``NO_CONSENSUS``); nothing is returned for a pose that
+failed.
+
+Estimators: :class:`PoseEstimator` is the protocol every backend follows (this one, and remote
+ones such as a BundleSDF / FoundationPose worker reached over zenoh: :mod:`.worker`);
+:data:`ESTIMATORS` is the registry.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable, Sequence
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import check_rigid, pose_error
+from .features import FeatureConfig, FrameFeatures, check_visible, extract
+from .icp import IcpConfig, icp_refine
+from .ransac import RansacConfig, msac_cost, ransac_rigid, refit, residuals
+from .score import ScoreConfig, score_pose
+from .types import AlignmentError, FailureReason, RelativePose, RGBDFrame
+
+log = logging.getLogger(__name__)
+
+PAPER_M = 10  # demo frames (HRT1 §IV: BundleSDF on M = 10 demo frames ...)
+PAPER_N = 5  # ... and N = 5 live frames
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignConfig:
+    """The default estimator's parameters (paper defaults M = 10, N = 5 for frame selection)."""
+
+    demo_frames: int = PAPER_M  # M: used by the frame selection of the CLI / loaders
+    live_frames: int = PAPER_N  # N
+    features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
+    ransac: RansacConfig = dataclasses.field(default_factory=RansacConfig)
+    icp: IcpConfig = dataclasses.field(default_factory=IcpConfig)
+    score: ScoreConfig = dataclasses.field(default_factory=ScoreConfig)
+    ratio: float = 0.8  # Lowe's ratio test
+    min_depth_px: int = 50  # [px] valid depth readings a set needs in its best frame's mask
+    min_unique_inliers: int = 6  # distinct demo points among the pooled inliers, below: NO_CONSENSUS
+    agree_rot: float = float(np.deg2rad(5.0))  # [rad] a pair "agrees" within 5° ...
+    agree_trans: float = 0.02  # [m] ... and 2 cm
+    rival_rot: float = float(np.deg2rad(10.0))  # [rad] a "rival" hypothesis differs by more
+    rival_trans: float = 0.03  # [m]
+    max_pairs: int = 0  # 0: all M x N pairs; else the pairs with most matches
+    pooled_iterations: int = 1000  # RANSAC triplets drawn from all pairs' matches together
+    max_pooled_matches: int = 2000  # pooled matches used to draw and score hypotheses (random subset)
+
+    def __post_init__(self):
+        if self.demo_frames < 1 or self.live_frames < 1:
+            raise ValueError(f"AlignConfig: need at least one demo and one live frame, got "
+                             f"M={self.demo_frames}, N={self.live_frames}")
+        if not 0.0 < self.ratio <= 1.0:
+            raise ValueError(f"AlignConfig.ratio must be in (0, 1], got {self.ratio}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@runtime_checkable
+class PoseEstimator(Protocol):
+    """Every relative-pose backend: same inputs, same :class:`RelativePose` out (or an
+    :class:`AlignmentError`). ``name`` goes into the result."""
+
+    name: str
+
+    def estimate(self, demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndarray],
+                 live_frames: Sequence[RGBDFrame], live_masks: Sequence[np.ndarray],
+                 K: np.ndarray, K_live: np.ndarray | None = None) -> RelativePose: ...
+
+
+# ----------------------------------------------------------------------------- input checks
+
+def check_inputs(demo_frames, demo_masks, live_frames, live_masks, K) -> tuple[np.ndarray, tuple[int, int]]:
+    """Validate shapes and sizes; :class:`AlignmentError` (BAD_INPUT) naming what is wrong."""
+    bad = FailureReason.BAD_INPUT
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise AlignmentError(bad, f"K must be a 3x3 camera matrix with positive focal lengths, got {K.tolist()}")
+    if len(demo_frames) == 0 or len(live_frames) == 0:
+        raise AlignmentError(bad, f"need at least one demo and one live frame, got {len(demo_frames)} "
+                                  f"and {len(live_frames)}")
+    shape = None
+    for part, frames, masks in (("demo", demo_frames, demo_masks), ("live", live_frames, live_masks)):
+        if len(masks) != len(frames):
+            raise AlignmentError(bad, f"{len(frames)} {part} frames but {len(masks)} {part} masks")
+        for k, (f, m) in enumerate(zip(frames, masks)):
+            rgb, depth = np.asarray(f.rgb), np.asarray(f.depth_m)
+            if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+                raise AlignmentError(bad, f"{part} frame {k}: colour must be (H, W, 3) uint8, got "
+                                          f"{rgb.shape} {rgb.dtype}")
+            if depth.shape != rgb.shape[:2]:
+                raise AlignmentError(bad, f"{part} frame {k}: depth {depth.shape} and colour "
+                                          f"{rgb.shape[:2]} differ in size")
+            if depth.dtype.kind != "f":
+                raise AlignmentError(bad, f"{part} frame {k}: depth must be float metres, got {depth.dtype} "
+                                          "(uint16 millimetres? divide by 1000)")
+            m = np.asarray(m)
+            if m.shape != rgb.shape[:2]:
+                raise AlignmentError(bad, f"{part} mask {k} is {m.shape[1]}x{m.shape[0]} (W x H) but the "
+                                          f"frame is {rgb.shape[1]}x{rgb.shape[0]}: masks must match their frames")
+            if f.T_ref_c is not None:
+                try:
+                    check_rigid(f.T_ref_c, f"{part} frame {k} T_ref_c")
+                except InputError as exc:
+                    raise AlignmentError(bad, str(exc)) from None
+            if shape is None:
+                shape = rgb.shape[:2]
+    return K, shape
+
+
+# ----------------------------------------------------------------------------- matching
+
+_MATCHERS: dict[int, cv2.BFMatcher] = {}
+
+
+def match_ratio(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
+    """(k, 2) indices (a, b) passing Lowe's ratio test, best b per a, unique in b."""
+    if len(desc_a) < 1 or len(desc_b) < 2:
+        return np.zeros((0, 2), int)
+    norm = cv2.NORM_L2 if desc_a.dtype == np.float32 else cv2.NORM_HAMMING
+    if norm not in _MATCHERS:
+        _MATCHERS[norm] = cv2.BFMatcher(norm)
+    knn = _MATCHERS[norm].knnMatch(desc_a, desc_b, k=2)
+    out = [(m[0].queryIdx, m[0].trainIdx, m[0].distance) for m in knn
+           if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    if not out:
+        return np.zeros((0, 2), int)
+    arr = np.array(out)
+    # keep the best match per live feature
+    order = np.argsort(arr[:, 2])
+    _, first = np.unique(arr[order, 1].astype(int), return_index=True)
+    keep = order[first]
+    return arr[keep, :2].astype(int)
+
+
+# ----------------------------------------------------------------------------- the estimator
+
+def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndarray],
+                  live_frames: Sequence[RGBDFrame], live_masks: Sequence[np.ndarray], K: np.ndarray,
+                  config: AlignConfig = AlignConfig(), *, K_live: np.ndarray | None = None) -> RelativePose:
+    """ΔT (demo reference camera -> live reference camera) of the masked object, its score and
+    flag (module docstring). ``K`` the intrinsics (of the demo frames, when ``K_live`` gives
+    the live camera's own). Raises :class:`AlignmentError` when no pose can be trusted."""
+    t_start = time.perf_counter()
+    K, _shape = check_inputs(demo_frames, demo_masks, live_frames, live_masks, K)
+    K_l = K if K_live is None else check_inputs(live_frames[:1], live_masks[:1], live_frames[:1],
+                                                live_masks[:1], K_live)[0]
+    fc = config.features
+    timing: dict[str, float] = {}
+    t0 = time.perf_counter()
+    demo_f = [extract(f.rgb, f.depth_m, m, K, f.T_ref_c, fc) for f, m in zip(demo_frames, demo_masks)]
+    live_f = [extract(f.rgb, f.depth_m, m, K_l, f.T_ref_c, fc) for f, m in zip(live_frames, live_masks)]
+    timing["features"] = time.perf_counter() - t0
+    check_visible(live_f, fc, "live", config.min_depth_px)
+    check_visible(demo_f, fc, "demo", config.min_depth_px)
+    # pairs
+    t0 = time.perf_counter()
+    pairs = _pair_matches(demo_f, live_f, config.ratio, config.max_pairs)
+    n_matches = int(sum(len(m) for _, _, m in pairs))
+    if n_matches < 3:
+        raise AlignmentError(FailureReason.TOO_FEW_MATCHES,
+                             f"no demo/live frame pair has feature matches ({n_matches} in all; "
+                             f"{sum(f.n for f in demo_f)} demo and {sum(f.n for f in live_f)} live features): "
+                             "too little texture, or not the same object?",
+                             details={"demo_features": [f.n for f in demo_f], "live_features": [f.n for f in live_f]})
+    P = np.concatenate([demo_f[i].xyz[m[:, 0]] for i, j, m in pairs])
+    Q = np.concatenate([live_f[j].xyz[m[:, 1]] for i, j, m in pairs])
+    pair_id = np.concatenate([np.full(len(m), k) for k, (_, _, m) in enumerate(pairs)])
+    timing["match"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rc = config.ransac
+    rng = np.random.default_rng(rc.seed)
+    hyps, hyp_pair, pair_inl = [], [], np.zeros(len(pairs), int)
+    for k in range(len(pairs)):
+        sel = pair_id == k
+        fit = ransac_rigid(P[sel], Q[sel], rc, rng)
+        if fit is not None and fit.n_inliers >= rc.min_inliers:
+            hyps.append(fit.T)
+            hyp_pair.append(k)
+            pair_inl[k] = fit.n_inliers
+    n_pair_hyps = len(hyps)
+    # pooled hypotheses: triplets drawn from all pairs' matches at once (few matches per pair)
+    sub = (rng.choice(len(P), config.max_pooled_matches, replace=False)
+           if len(P) > config.max_pooled_matches else np.arange(len(P)))
+    pooled = ransac_rigid(P[sub], Q[sub], dataclasses.replace(rc, iterations=config.pooled_iterations), rng)
+    if pooled is not None and pooled.n_inliers >= rc.min_inliers:
+        hyps.append(pooled.T)
+        hyp_pair.append(-1)
+    if not hyps:
+        raise AlignmentError(FailureReason.NO_CONSENSUS,
+                             f"no frame pair has a rigid motion with {rc.min_inliers}+ inlier matches "
+                             f"({n_matches} matches over {len(pairs)} pairs)",
+                             details={"matches": n_matches, "pairs": len(pairs)})
+    Hs = np.stack(hyps)
+    tau = rc.inlier_threshold
+    cost = msac_cost(residuals(Hs, P[sub], Q[sub]), tau)
+    best = int(np.argmin(cost))
+    fit = refit(Hs[best], P, Q, tau, rounds=3)
+    T_feat = fit.T
+    n_unique = _unique_count(P[fit.inliers])
+    if n_unique < config.min_unique_inliers:
+        raise AlignmentError(FailureReason.NO_CONSENSUS,
+                             f"the best rigid motion is supported by only {n_unique} distinct demo features "
+                             f"({fit.n_inliers} matches; need {config.min_unique_inliers}): the demo and live views "
+                             "share too little of the object's surface", details={"inliers": fit.n_inliers,
+                                                                                 "unique_inliers": n_unique})
+    # agreement of the pairs' own poses, and rivals: hypotheses explaining other matches
+    dt, dr = _pose_error_at(Hs[:n_pair_hyps], T_feat, P[fit.inliers])
+    agree = (dt <= config.agree_trans) & (dr <= config.agree_rot)
+    inl_h = residuals(Hs, P[sub], Q[sub]) < tau
+    overlap = (inl_h & fit.inliers[sub][None]).sum(1) / np.maximum(inl_h.sum(1), 1)
+    rival = overlap < 0.5
+    rival_inl = int(inl_h.sum(1)[rival].max()) if rival.any() else 0
+    rival_ratio = rival_inl / max(int(fit.inliers[sub].sum()), 1)
+    timing["ransac"] = time.perf_counter() - t0
+    # ICP
+    t0 = time.perf_counter()
+    T = T_feat
+    icp = None
+    if config.icp.enabled:
+        D = np.concatenate([f.cloud for f in demo_f])
+        L = np.concatenate([f.cloud for f in live_f])
+        icp = icp_refine(T_feat, D, L, P[fit.inliers], Q[fit.inliers], config.icp, np.random.default_rng(rc.seed))
+        if icp.applied:
+            T = icp.T
+    timing["icp"] = time.perf_counter() - t0
+    # stats and score
+    r_final = residuals(T, P, Q)
+    inl_final = r_final < tau
+    spread = _spread(P[fit.inliers])
+    icp_dt, icp_dr = pose_error(T, T_feat)
+    stats = {
+        "demo_features": [f.n for f in demo_f], "live_features": [f.n for f in live_f],
+        "demo_mask_px": [f.mask_px for f in demo_f], "live_mask_px": [f.mask_px for f in live_f],
+        "pairs": len(pairs), "pairs_with_pose": n_pair_hyps, "pairs_agree": int(agree.sum()),
+        "agree_frac": float(agree.sum() / max(n_pair_hyps, 1)),
+        "matches": n_matches, "inliers": int(fit.n_inliers), "inliers_final": int(inl_final.sum()),
+        "inlier_frac": float(fit.n_inliers / max(n_matches, 1)),
+        "unique_demo_inliers": int(n_unique),
+        "feat_rms": float(fit.rms), "spread": float(spread),
+        "rival_ratio": float(rival_ratio),
+        "icp_applied": bool(icp is not None and icp.applied),
+        "icp_fitness": float(icp.fitness) if icp is not None else 0.0,
+        "icp_rms": float(icp.rms_plane) if icp is not None and icp.applied else float("nan"),
+        "icp_sigma_rot": float(icp.sigma_rot) if icp is not None and icp.applied else float("nan"),
+        "icp_sigma_trans": float(icp.sigma_trans) if icp is not None and icp.applied else float("nan"),
+        "icp_shift_m": float(icp_dt), "icp_turn_rad": float(icp_dr),
+        "timing": timing,
+    }
+    score = score_pose(stats, config.score)
+    flagged = bool(score < config.score.flag_below)
+    stats["T_feat"] = T_feat.tolist()
+    return RelativePose(T, score, flagged, stats, time.perf_counter() - t_start, "features")
+
+
+def _pair_matches(demo_f: list[FrameFeatures], live_f: list[FrameFeatures], ratio: float,
+                  max_pairs: int) -> list[tuple[int, int, np.ndarray]]:
+    pairs = []
+    for i, a in enumerate(demo_f):
+        if a.n == 0:
+            continue
+        for j, b in enumerate(live_f):
+            if b.n < 2:
+                continue
+            m = match_ratio(a.desc, b.desc, ratio)
+            if len(m) >= 3:
+                pairs.append((i, j, m))
+    if max_pairs and len(pairs) > max_pairs:
+        pairs = sorted(pairs, key=lambda p: -len(p[2]))[:max_pairs]
+    return pairs
+
+
+def _pose_error_at(Ts: np.ndarray, T_ref: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation angle and the displacement of the points' centroid between each T and T_ref
+    (the error where the object is, not at the camera's origin)."""
+    c = P.mean(0) if len(P) else np.zeros(3)
+    a = np.einsum("kij,j->ki", Ts[:, :3, :3], c) + Ts[:, :3, 3]
+    b = T_ref[:3, :3] @ c + T_ref[:3, 3]
+    _, dr = pose_error(Ts, T_ref[None])
+    return np.linalg.norm(a - b, axis=1), dr
+
+
+def _spread(P: np.ndarray) -> float:
+    """RMS distance [m] of points from their centroid (the lever arm of the rotation)."""
+    if len(P) == 0:
+        return 0.0
+    return float(np.sqrt(np.mean(np.sum((P - P.mean(0)) ** 2, axis=1))))
+
+
+def _unique_count(P: np.ndarray, res: float = 0.002) -> int:
+    if len(P) == 0:
+        return 0
+    return len(np.unique(np.floor(P / res).astype(np.int64), axis=0))
+
+
+# ----------------------------------------------------------------------------- backends
+
+@dataclasses.dataclass(frozen=True)
+class FeatureEstimator:
+    """The embedded default: features + depth + RANSAC + ICP (:func:`relative_pose`)."""
+
+    config: AlignConfig = AlignConfig()
+    name: str = "features"
+
+    def estimate(self, demo_frames, demo_masks, live_frames, live_masks, K, K_live=None) -> RelativePose:
+        return relative_pose(demo_frames, demo_masks, live_frames, live_masks, K, self.config, K_live=K_live)
+
+
+def _remote_factory(**kw) -> PoseEstimator:
+    from .worker import RemoteEstimator
+
+    return RemoteEstimator(**kw)
+
+
+# name -> factory(**options): the one registry of relative-pose backends
+ESTIMATORS: dict[str, Callable[..., PoseEstimator]] = {
+    "features": lambda **kw: FeatureEstimator(**kw),
+    "remote": _remote_factory,
+}
+
+
+def get_estimator(name: str, **options) -> PoseEstimator:
+    if name not in ESTIMATORS:
+        raise AlignmentError(FailureReason.BAD_INPUT, f"unknown estimator {name!r} (known: {', '.join(ESTIMATORS)})")
+    return ESTIMATORS[name](**options)
+
+
+def transform_check(T_delta: np.ndarray) -> np.ndarray:
+    """ΔT validated as a rigid transform (for poses that come from outside)."""
+    return check_rigid(T_delta, "T_delta", tol=1e-5)
+
+
+__all__ = [
+    "ESTIMATORS",
+    "AlignConfig",
+    "FeatureEstimator",
+    "PoseEstimator",
+    "check_inputs",
+    "get_estimator",
+    "relative_pose",
+]
