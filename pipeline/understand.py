@@ -10,6 +10,14 @@ and writes
   ``translation_after`` (F, 3) [m] (the keypoints' mean before / after depth alignment);
   ``frame_ids`` (F,); optionally ``vertices`` (F, V, 3) + ``faces`` (mesh hands);
 - ``<demo>/out/masks/<object>/NNNNNN.png``: uint8, 255 = object (frames without a mask have no file);
+**Given masks are never overwritten.** An object whose ``out/masks/<object>/`` already holds
+masks (the ground truth ``hrt1 synth`` writes, masks a user supplied, or an earlier run's) is
+not segmented: those masks are its masks (backend ``given``, reported as a message), and the
+other objects' segmentation treats them as occluders. With ``resegment=True``
+(``--resegment``) the object is segmented anew, and the old folder is first moved, whole, to
+``<demo>/out/masks.prev/<object>/<UTC timestamp>/`` (reported in ``written`` and the
+messages), so ``out/masks/<object>/`` (what :meth:`Demo.mask` reads) always holds one
+consistent set and nothing is lost.
 - ``<demo>/out/understand.json``: parameters, timings and every per-frame message.
 
 Bad input never loses the other frames: a frame without a hand, without depth, an object not
@@ -20,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -38,6 +47,7 @@ log = logging.getLogger(__name__)
 
 HANDS_FILE = "hands.npz"
 SUMMARY_FILE = "understand.json"
+PREV_MASKS_DIR = "masks.prev"  # under out/: masks replaced by --resegment, <object>/<timestamp>/
 HAND_BACKENDS = ("mediapipe", "hamer", "oracle")
 OBJECT_BACKENDS = ("classical", "hf", "oracle", "none")
 
@@ -49,6 +59,9 @@ class UnderstandConfig:
     search_every: int = 4  # MediaPipe: while no hand is followed, the full tiled search every N frames
     hamer_dir: str | None = None  # HaMeR results folder (default: found in the demo)
     hand_occluders: bool = False  # give the hands' masks to the object stage as occluders
+    hf_dino: str | None = None  # objects=hf: GroundingDINO folder / cached id (default grounding-dino-tiny)
+    hf_sam2: str | None = None  # objects=hf: SAM2 folder / cached id (default sam2.1-hiera-tiny)
+    resegment: bool = False  # segment objects that already have masks (the old ones are moved aside)
     oracle_noise_px: float = 3.0
     oracle_depth_bias: tuple[float, float] = (0.10, 0.25)
     align: AlignConfig = dataclasses.field(default_factory=AlignConfig)
@@ -230,20 +243,41 @@ def understand(demo: Demo, config: UnderstandConfig | None = None, prompts: Mapp
     if config.objects != "none":
         t0 = time.perf_counter()
         prompts = dict(prompts) if prompts is not None else prompts_from_meta(demo)
+        if config.objects == "oracle" and not prompts:
+            if truth is None:
+                raise InputError(f"{demo.root}: the oracle object backend needs the synthetic scene's truth")
+            prompts = {n: Prompt(text=n) for n in truth.object_names}
+        given: dict[str, ObjectTrack] = {}
+        if not config.resegment:  # given masks win: never segment (and overwrite) them
+            for name in list(prompts):
+                if has_given_masks(demo, name):
+                    given[name] = given_track(demo, name, idx)
+                    n_ok = sum(m is not None for m in given[name].masks)
+                    messages.append({"frame": None, "frame_id": None, "stage": f"objects:{name}",
+                                     "message": f"using the given masks in {demo.mask_dir(name)} ({n_ok}/{F} frames); "
+                                                "not segmented (--resegment segments anew, keeping the old ones "
+                                                f"in out/{PREV_MASKS_DIR}/)"})
+            prompts = {n: p for n, p in prompts.items() if n not in given}
         if config.objects == "oracle":
             from .objects.oracle import oracle_tracks
 
             if truth is None:
                 raise InputError(f"{demo.root}: the oracle object backend needs the synthetic scene's truth")
-            tracks = oracle_tracks(truth, list(prompts) or truth.object_names)
+            tracks = oracle_tracks(truth, list(prompts))
             tracks = [dataclasses.replace(t, masks=[t.masks[i] for i in idx], messages=[t.messages[i] for i in idx],
                                           scores=t.scores[idx]) for t in tracks]
         elif prompts:
-            tracks = _track_objects(demo, config, prompts, idx, hand_track, messages, progress)
+            tracks = _track_objects(demo, config, prompts, idx, hand_track, messages, progress,
+                                    given={n: t for n, t in given.items()})
+        elif given:
+            tracks = []
         else:
             messages.append({"frame": None, "frame_id": None, "stage": "objects",
                              "message": "no object prompts (give --prompt NAME=x0,y0,x1,y1 or 'prompts' in meta.json)"})
+        tracks = list(given.values()) + tracks
         for t in tracks:
+            if t.backend == "given":
+                continue
             for k, m in enumerate(t.messages):
                 if m:
                     messages.append({"frame": idx[k], "frame_id": demo.frame_ids[idx[k]], "stage": f"objects:{t.name}",
@@ -259,7 +293,32 @@ def understand(demo: Demo, config: UnderstandConfig | None = None, prompts: Mapp
     return result
 
 
-def _track_objects(demo, config, prompts, idx, hand_track, messages, progress) -> list[ObjectTrack]:
+def has_given_masks(demo: Demo, name: str) -> bool:
+    """Whether ``out/masks/<name>/`` holds at least one mask file."""
+    d = demo.mask_dir(name)
+    return d.is_dir() and any(p.suffix.lower() == ".png" for p in d.iterdir())
+
+
+def given_track(demo: Demo, name: str, idx: list[int]) -> ObjectTrack:
+    """The masks in ``out/masks/<name>/`` as a track (None, with a message, where a frame has none)."""
+    masks, msgs = [], []
+    for i in idx:
+        try:
+            m = demo.mask(name, i)
+            msgs.append("" if m is not None else "no given mask for this frame")
+        except HRT1Error as exc:
+            m = None
+            msgs.append(f"given mask unreadable: {exc}")
+        masks.append(m)
+    scores = np.array([0.0 if m is None else 1.0 for m in masks])
+    first = next((m for m in masks if m is not None), None)
+    from .objects.types import mask_box
+
+    return ObjectTrack(name, masks, scores, msgs, box=None if first is None else mask_box(first), backend="given")
+
+
+def _track_objects(demo, config, prompts, idx, hand_track, messages, progress,
+                   given: Mapping[str, ObjectTrack] | None = None) -> list[ObjectTrack]:
     K = demo.K
     items = list(prompts.items())
     shape = demo.image_size
@@ -277,6 +336,7 @@ def _track_objects(demo, config, prompts, idx, hand_track, messages, progress) -
             yield rgb, depth
 
     occ = None
+    given = dict(given or {})
     if config.hand_occluders and hand_track is not None:
         from .hands.types import HandObservation as HO
 
@@ -290,6 +350,17 @@ def _track_objects(demo, config, prompts, idx, hand_track, messages, progress) -
                 return None
             return occluder_mask(o, depth, K, config.align)
 
+    if given:  # the given objects' masks are occluders of the ones segmented here
+        hand_occ = occ
+
+        def occ(k):
+            out = hand_occ(k) if hand_occ is not None else None
+            for t in given.values():
+                m = t.masks[k]
+                if m is not None:
+                    out = m.copy() if out is None else (out | m)
+            return out
+
     if config.objects == "classical":
         from .objects.classical import ClassicalSegmenter
 
@@ -297,8 +368,11 @@ def _track_objects(demo, config, prompts, idx, hand_track, messages, progress) -
         return seg.track(frames(), items, K, occ,
                          progress=(lambda k: progress("objects", k, len(idx))) if progress else None)
     if config.objects == "hf":
-        raise InputError("the GroundingDINO + SAM2 (transformers) object backend is not written yet; "
-                         "use --objects classical (box / click prompts) or oracle")
+        from .objects.hf import DEFAULT_DINO, DEFAULT_SAM2, HFConfig, HFObjects
+
+        seg = HFObjects(HFConfig(dino=config.hf_dino or DEFAULT_DINO, sam2=config.hf_sam2 or DEFAULT_SAM2))
+        return seg.track(frames(), items, K, occ,
+                         progress=(lambda k: progress("objects", k, len(idx))) if progress else None)
     raise InputError(f"unknown objects backend {config.objects!r}")
 
 
@@ -320,14 +394,27 @@ def write_results(demo: Demo, result: UnderstandResult, config: UnderstandConfig
                 arrays["faces"] = np.asarray(h.faces, dtype=np.int64)
         write_npz_atomic(out / HANDS_FILE, **arrays)
         result.written["hands"] = str(out / HANDS_FILE)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     for t in result.objects:
         d = demo.mask_dir(t.name)
+        if t.backend == "given":  # read from there: nothing to write
+            result.written[f"masks:{t.name}"] = str(d)
+            continue
+        if d.is_dir() and any(d.iterdir()):
+            prev = out / PREV_MASKS_DIR / t.name / stamp
+            k = 1
+            while prev.exists():
+                prev = out / PREV_MASKS_DIR / t.name / f"{stamp}-{k}"
+                k += 1
+            prev.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(d, prev)  # one rename: the old set is kept whole
+            result.written[f"masks_prev:{t.name}"] = str(prev)
+            result.messages.append({"frame": None, "frame_id": None, "stage": f"objects:{t.name}",
+                                    "message": f"the earlier masks were moved to {prev}"})
         d.mkdir(parents=True, exist_ok=True)
         for fid, m in zip(result.frame_ids, t.masks):
             p = d / f"{fid}.png"
             if m is None:
-                if p.exists():
-                    p.unlink()  # a stale mask of an earlier run must not pass for this one's
                 continue
             write_bytes_atomic(p, encode_png(m.astype(np.uint8) * 255))
         result.written[f"masks:{t.name}"] = str(d)

@@ -33,7 +33,13 @@ def test_understand_oracle_hands_classical_objects_writes_the_contract(scene, tm
     truth, demo = load_truth(root), open_demo(root / "demo", check="structure")
     prompts = {n: Prompt(box=mask_box(truth.mask("demo", 0, n))) for n in truth.object_names}
     prompts["ghost"] = Prompt(box=(700, 500, 720, 520))  # outside the 640x480 image
-    res = understand(demo, UnderstandConfig(hands="oracle", objects="classical"), prompts)
+    gt_before = {n: sorted(p.name for p in demo.mask_dir(n).iterdir()) for n in truth.object_names}
+    res = understand(demo, UnderstandConfig(hands="oracle", objects="classical", resegment=True), prompts)
+    for n in truth.object_names:  # the synthetic truth masks that were there are kept, whole
+        (prev,) = (root / "demo" / "out" / "masks.prev" / n).iterdir()
+        assert sorted(p.name for p in prev.iterdir()) == gt_before[n]
+        assert res.written[f"masks_prev:{n}"] == str(prev)
+        assert np.array_equal(cv2.imread(str(prev / "000007.png"), cv2.IMREAD_GRAYSCALE) > 0, truth.mask("demo", 7, n))
 
     with np.load(root / "demo" / "out" / "hands.npz") as d:
         F = demo.num_frames
@@ -84,3 +90,44 @@ def test_cli_understand_bad_backend_is_an_error(scene, capsys):
 
     with pytest.raises(SystemExit):
         main(["understand", str(scene / "demo"), "--hands", "nope"])
+
+
+def test_given_masks_are_used_and_never_overwritten(scene, tmp_path, capsys):
+    """Masks already in out/masks/<object>/ (here the synthetic truth) are that object's masks."""
+    import hashlib
+
+    from pipeline.demo_store import open_demo
+    from pipeline.objects import Prompt, iou, mask_box
+    from pipeline.synth.truth import load_truth
+    from pipeline.understand import UnderstandConfig, understand
+    from server.cli import main
+
+    shutil.copytree(scene, tmp_path / "s")
+    root = tmp_path / "s"
+    truth, demo = load_truth(root), open_demo(root / "demo", check="structure")
+    box, plate = truth.object_names  # manipulated first
+    shutil.rmtree(demo.mask_dir(plate))  # the plate has no masks: it is segmented
+    (demo.mask_dir(box) / "000002.png").unlink()  # a gap in the given masks stays a gap
+
+    def digest():
+        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(demo.mask_dir(box).iterdir())}
+
+    before = digest()
+    prompts = {n: Prompt(box=mask_box(truth.mask("demo", 0, n))) for n in (box, plate)}
+    res = understand(demo, UnderstandConfig(hands="none", objects="classical"), prompts, frames=range(5))
+    assert digest() == before
+    assert not (root / "demo" / "out" / "masks.prev").exists()
+    tb, tp = res.objects
+    assert (tb.name, tb.backend, tp.name, tp.backend) == (box, "given", plate, "classical")
+    assert tb.masks[2] is None and all(np.array_equal(tb.masks[i], truth.mask("demo", i, box)) for i in (0, 1, 3))
+    assert any("using the given masks" in m["message"] for m in res.messages if m["stage"] == f"objects:{box}")
+    for i in range(5):  # the plate never takes the given box's pixels
+        assert not (tp.masks[i] & truth.mask("demo", i, box)).any()
+        assert iou(demo.mask(plate, i), truth.mask("demo", i, plate)) > 0.7
+    summary = json.loads((root / "demo" / "out" / "understand.json").read_text())
+    assert summary["objects"][box]["backend"] == "given"
+
+    # the CLI without --resegment: the same, nothing moved; every object given -> nothing segmented
+    rc = main(["understand", str(root / "demo"), "--hands", "none", "--prompts-from-truth"])
+    assert rc == 0 and "given masks, not segmented" in capsys.readouterr().out
+    assert digest() == before and not (root / "demo" / "out" / "masks.prev").exists()

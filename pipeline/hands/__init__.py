@@ -4,8 +4,9 @@ Backends (one explicit registry, :data:`BACKENDS`):
 
 - ``mediapipe`` (default): MediaPipe hand landmarks, offline, tiled search for small hands
   (:mod:`.mediapipe_backend`);
-- ``hamer``: HaMeR's own output files or the HRT1 authors' processed ones (:mod:`.hamer`), and
-  (a zenoh worker protocol to serve an estimator from a GPU machine is not written yet);
+- ``hamer``: HaMeR's own output files or the HRT1 authors' processed ones (:mod:`.hamer`);
+- ``remote``: any of these served from another (GPU) machine over zenoh: a worker queryable
+  and a client backend with the same ``estimate(rgb, K)`` protocol (:mod:`.remote`);
 - ``oracle``: a synthetic scene's truth with HaMeR-like noise (:mod:`.oracle`).
 
 Then :func:`align_hand` (the paper's Eq. 1) and :func:`build_track` (temporal handling).
@@ -20,6 +21,7 @@ BACKENDS: dict[str, str] = {
     "mediapipe": "MediaPipe hand landmarks (offline, CPU), tiled search for small hands",
     "hamer": "HaMeR results (files per frame: out/hamer/model/ or hamer_out/)",
     "oracle": "a synthetic scene's true hand with HaMeR-like noise",
+    "remote": "any estimator served by a HandsWorker over zenoh (pipeline.hands.remote)",
 }
 DEFAULT_BACKEND = "mediapipe"
 

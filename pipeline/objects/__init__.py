@@ -2,7 +2,7 @@
 
 Backends (:data:`BACKENDS`): ``classical`` (default: GrabCut seeded by depth, optical-flow
 tracking; :mod:`.classical`), ``oracle`` (a synthetic scene's truth; :mod:`.oracle`). The
-GroundingDINO + SAM2 (transformers) adapter is not written yet (``hf`` names it and refuses).
+``hf``: GroundingDINO + SAM2 through transformers (:mod:`.hf`, imported on use).
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from .types import ObjectTrack, Prompt, iou, mask_box
 
 BACKENDS: dict[str, str] = {
     "classical": "box / click prompt -> GrabCut seeded by depth -> optical-flow tracking (CPU)",
-    "hf": "GroundingDINO + SAM2 through transformers (not written yet: refuses with a message)",
+    "hf": "GroundingDINO (text -> box) + SAM2 (box -> masks) through transformers, local weights",
     "oracle": "a synthetic scene's true masks",
 }
 DEFAULT_BACKEND = "classical"

@@ -61,7 +61,8 @@ def run_bench_understand(args) -> dict:
         truth, demo = load_truth(scene), open_demo(scene / "demo", check="structure")
         prompts = {n: Prompt(box=mask_box(truth.mask("demo", 0, n))) for n in truth.object_names}
         t0 = time.perf_counter()
-        res = understand(demo, UnderstandConfig(hands=args.hands), prompts)
+        # resegment: the synthetic demo carries its true masks in out/masks/ (moved aside, kept)
+        res = understand(demo, UnderstandConfig(hands=args.hands, resegment=True), prompts)
         total = time.perf_counter() - t0
         F = res.frames
         ious = {t.name: float(np.mean([iou(m if m is not None else np.zeros(demo.image_size, bool),

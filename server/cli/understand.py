@@ -6,6 +6,9 @@ hand, keypoints_2d, side, confidence, valid, aligned, translation_before / trans
 and every per-frame message). Object prompts come from ``--prompt NAME=x0,y0,x1,y1`` (or
 ``NAME=u,v`` for a click; repeat per object, the one that ends on top first) or from meta.json's
 ``"prompts"``; ``--prompts-from-truth`` takes boxes from a synthetic scene's first-frame masks.
+An object whose ``out/masks/<object>/`` already holds masks (ground truth, a user's masks, an
+earlier run's) is not segmented: those masks are used, and never overwritten; ``--resegment``
+segments it anew and moves the old masks, whole, to ``out/masks.prev/<object>/<timestamp>/``.
 Problems of single frames (no hand, missing depth, no object at the prompt) are reported per
 frame and never stop the run.
 """
@@ -33,6 +36,11 @@ def register(subparsers) -> None:
     p.add_argument("--search-every", type=int, default=4,
                    help="while no hand is followed, run the tiled hand search every N frames (default 4)")
     p.add_argument("--hand-occluders", action="store_true", help="cut the hands' pixels out of object masks")
+    p.add_argument("--dino", help="--objects hf: GroundingDINO folder or cached model id")
+    p.add_argument("--sam2", help="--objects hf: SAM2 folder or cached model id")
+    p.add_argument("--resegment", action="store_true",
+                   help="segment objects that already have masks in out/masks/ (default: use those); "
+                        "the old masks are moved to out/masks.prev/<object>/<timestamp>/")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
 
@@ -75,7 +83,8 @@ def run(args) -> int:
     demo = open_demo(args.demo, check="structure")
     config = UnderstandConfig(hands=args.hands, objects=args.objects, search_every=args.search_every,
                               hamer_dir=str(args.hamer_dir) if args.hamer_dir else None,
-                              hand_occluders=args.hand_occluders)
+                              hand_occluders=args.hand_occluders, resegment=args.resegment,
+                              hf_dino=args.dino, hf_sam2=args.sam2)
     prompts = parse_prompts(args.prompt) if args.prompt else (truth_prompts(demo) if args.prompts_from_truth else None)
     bars: dict[str, tqdm] = {}
 
@@ -98,7 +107,11 @@ def run(args) -> int:
             print(f"hands: {h['valid_frames']}/{result.frames} frames, {h['aligned_frames']} depth-aligned "
                   f"-> {result.written.get('hands')}")
         for name, o in summary["objects"].items():
-            print(f"{name}: masks on {o['frames_with_mask']}/{result.frames} frames -> {result.written.get('masks:' + name)}")
+            how = " (given masks, not segmented)" if o["backend"] == "given" else ""
+            print(f"{name}: masks on {o['frames_with_mask']}/{result.frames} frames{how} -> "
+                  f"{result.written.get('masks:' + name)}")
+            if result.written.get("masks_prev:" + name):
+                print(f"  the earlier masks of {name} were moved to {result.written['masks_prev:' + name]}")
         print("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in summary["seconds"].items()))
         shown = [m for m in result.messages if m["message"] != "no hand found"]
         nohand = sum(m["message"] == "no hand found" for m in result.messages)
