@@ -150,7 +150,12 @@ def test_synthetic_accuracy_and_baseline(scenes):
         assert np.all(r.width[r.ok] >= 0) and np.all(r.width[r.ok] <= 0.1)
     # with a noisy hand the position is no worse than the baseline's (it is exact on clean keypoints:
     # the ideal gripper is defined by the same two tip keypoints)
-    assert rows[0.004][0] < rows[0.004][2] + 0.001, rows
+    assert rows[0.004][0] < rows[0.004][2], rows  # better position than the baseline with a noisy hand
+    # no systematic offset on exact keypoints (pad contacts + pad centres); without the smoothness
+    # term, which lags a little on these 40-frame demos (fast motion per frame)
+    r0 = transfer(_track(kp), TransferConfig(optimize=OptimizeConfig(smooth_weight=0.0)))
+    pos0, _ = pose_error(r0.T_ce[r0.ok], T[r0.ok])
+    assert np.median(pos0) < 0.0015, np.median(pos0)
 
 
 def test_equivariance_under_rigid_motion(scenes):
@@ -224,7 +229,7 @@ def test_real_hamer_hand_pads_on_fingertips_and_clear_of_palm(shared):
     hands = load_hamer_npz(root / "hamer_out" / "000135.npz", ply=root / "3dhand" / "000135.ply")
     assert hands.side[0] == "left"
     kp, v = hands.keypoints[0], hands.vertices[0]
-    nrm, part, distal = (a[0] for a in _mesh_surface(kp[None], v[None]))
+    nrm, part, distal, _ = (a[0] for a in _mesh_surface(kp[None], v[None]))
 
     def pad(tip, other, label):  # fingertip pad: distal vertices near the tip facing the other finger
         u = kp[other] - v

@@ -8,6 +8,12 @@ between hand point ``i`` (interior points only) and gripper point ``j``:
     i^*(j) = \\arg\\min_i δ(i, j), \\qquad j^*(i) = \\arg\\min_j δ(i, j), \\qquad
     (i, j) \\text{ corresponds} \\iff i = i^*(j) \\wedge j = j^*(i) \\wedge δ(i, j) \\le δ_{max}.
 
+With ``hand_side`` / ``gripper_side`` given (-1 thumb side, +1 finger side, 0 neither), only
+points of the same side may pair (``δ`` is taken as infinite otherwise): the l pad's points pair
+with thumb points only, the r pad's with index / middle points only. Without it a middle-finger
+point curled into the palm can be the nearest neighbour of an r-pad point in UGCS although it is
+2 to 3 cm from any contact.
+
 Each gripper point has at most one partner, so a frame's correspondences are one index per
 gripper point (``-1``: none): a fixed-size (F, G) array that batches over frames.
 """
@@ -25,6 +31,15 @@ from .ugcs import coords_to_directions, haversine
 class CorrespondenceConfig:
     max_angle_deg: float = 20.0  # [deg] δ_max: pairs further apart on the unit sphere are dropped
     min_pairs_per_side: int = 3  # fewer pairs on either pad: the frame is marked
+    by_side: bool = True  # l pad <-> thumb points only, r pad <-> index / middle points only
+    # pad model: a hand point enters the fit as its bone point and its pad point moves out by the
+    # finger's radius (a round finger touches a flat pad along a line one radius from its axis;
+    # skin points around the contact lie behind the pad and pushed the fit ~4 mm too wide)
+    bone_offset: bool = False
+    # [m] weight of a pair: exp(-d^2 / 2 sigma^2), d = the hand point's distance to its side's
+    # contact (the pads hold the object at the fingertip pulp, not along the whole finger); 0: off
+    contact_sigma: float = 0.012
+    anchor_weight: float = 8.0  # weight of a pair whose hand point is a pad contact (others <= 1)
 
     def __post_init__(self):
         if not 0.0 < self.max_angle_deg <= 180.0:
@@ -48,8 +63,12 @@ class Correspondences:
 
 
 def mutual_nearest(hand_coords: np.ndarray, hand_mask: np.ndarray, gripper_coords: np.ndarray,
-                   config: CorrespondenceConfig = CorrespondenceConfig()) -> Correspondences:
-    """Mutual nearest neighbours between hand (F, N, 2) [mask (F, N)] and gripper (G, 2) coordinates."""
+                   config: CorrespondenceConfig = CorrespondenceConfig(),
+                   hand_side: np.ndarray | None = None, gripper_side: np.ndarray | None = None) -> Correspondences:
+    """Mutual nearest neighbours between hand (F, N, 2) [mask (F, N)] and gripper (G, 2) coordinates.
+
+    ``hand_side`` (N,) or (F, N) and ``gripper_side`` (G,): optional side labels (module doc).
+    """
     hc = np.asarray(hand_coords, dtype=np.float64)
     gc = np.asarray(gripper_coords, dtype=np.float64)
     if hc.ndim == 2:
@@ -63,6 +82,10 @@ def mutual_nearest(hand_coords: np.ndarray, hand_mask: np.ndarray, gripper_coord
     ug = coords_to_directions(gc).astype(np.float32)
     S = uh @ ug.T  # (F, N, G)
     S[~mask] = -2.0
+    if hand_side is not None and gripper_side is not None:
+        hs = np.broadcast_to(np.asarray(hand_side), mask.shape)
+        gs = np.asarray(gripper_side)
+        S[(hs[..., None] != np.sign(gs)[None, None]) | (hs[..., None] == 0)] = -2.0
     F, _, G = S.shape
     i_star = np.argmax(S, axis=1)  # (F, G)
     j_star = np.argmax(S, axis=2)  # (F, N)
@@ -70,4 +93,5 @@ def mutual_nearest(hand_coords: np.ndarray, hand_mask: np.ndarray, gripper_coord
     back = j_star[f, i_star]  # (F, G)
     ang = haversine(hc[f, i_star], gc[None])  # the haversine distance of the chosen pairs
     ok = (back == np.arange(G)[None]) & (ang <= np.radians(config.max_angle_deg)) & mask[f, i_star]
+    ok &= S[f, i_star, np.arange(G)[None]] > -1.5
     return Correspondences(np.where(ok, i_star, -1), np.where(ok, ang, np.nan))

@@ -39,6 +39,7 @@ class GripperSurface:
     part: np.ndarray
     coords: np.ndarray
     canonical_width: float
+    centres: int = 0  # the last ``centres`` points are the pad centres (l then r)
 
     @property
     def num_points(self) -> int:
@@ -60,15 +61,22 @@ class GripperSurface:
                        np.ones(self.num_points, dtype=bool))
 
 
-def fetch_gripper_surface(n_along: int = 9, n_height: int = 4) -> GripperSurface:
-    """The Fetch pads sampled on an ``n_along`` x ``n_height`` grid per finger (both fingers)."""
+def fetch_gripper_surface(n_along: int = 9, n_height: int = 4, centres: bool = True) -> GripperSurface:
+    """The Fetch pads sampled on an ``n_along`` x ``n_height`` grid per finger (both fingers);
+    ``centres``: plus each pad's centre (x = mid-pad, z = 0; the last two points, l then r), the
+    partner of the hand's pad contact points (``HandSurfaceConfig.contact_points``)."""
     xs = np.linspace(FINGER_PAD_X[0], FINGER_PAD_X[1], n_along)
     zs = np.linspace(-FINGER_HALF_HEIGHT, FINGER_HALF_HEIGHT, n_height)
     X, Z = np.meshgrid(xs, zs, indexing="ij")
     x = np.concatenate([X.ravel(), X.ravel()])
     z = np.concatenate([Z.ravel(), Z.ravel()])
     side = np.concatenate([-np.ones(X.size), np.ones(X.size)])
+    if centres:
+        xm = 0.5 * (FINGER_PAD_X[0] + FINGER_PAD_X[1])
+        x = np.concatenate([x, [xm, xm]])
+        z = np.concatenate([z, [0.0, 0.0]])
+        side = np.concatenate([side, [-1.0, 1.0]])
     part = np.where(side < 0, GRIPPER_THUMB_SIDE, GRIPPER_FINGER_SIDE).astype(np.int64)
     w0 = float(GRIPPER_MAX_OPENING)
     p = np.stack([x, side * 0.5 * w0, z], axis=-1) - np.asarray(GRIPPER_PAD_CENTER_E)
-    return GripperSurface(x, z, side, part, sphere_coords(p), w0)
+    return GripperSurface(x, z, side, part, sphere_coords(p), w0, 2 if centres else 0)

@@ -63,6 +63,14 @@ class HandSurfaceConfig:
     visibility_cell_deg: float = 6.0  # [deg] cell of the "first surface seen from c" test; 0 = off
     visibility_depth: float = 0.006  # [m] a point this much behind the nearest one of its cell is hidden
     canonical_radius: float = CANONICAL_RADIUS  # [m]
+    # [m] tip keypoint -> pad contact along the tip-to-tip line, for thumb and index alike (the
+    # fingertip pulp; reference hand, scaled). Was the distal capsule radius (9.0 / 7.8 mm), which
+    # put the pinch point 0.6 mm towards the index finger.
+    tip_skin: float = 0.008
+    # add the two fingertip pad contacts as map points (part thumb / index, normal along the
+    # closing direction, depth 0): where the hand actually touches what it holds; their (λ, φ) are
+    # exactly those of the two pad centres
+    contact_points: bool = True
 
     def __post_init__(self):
         if self.n_along < 2 or self.n_around < 3:
@@ -88,6 +96,9 @@ class HandMap:
     contact_index: np.ndarray
     ok: np.ndarray
     reason: np.ndarray
+    bone: np.ndarray | None = None  # (F, N, 3): each point's bone point (point - depth * normal)
+    depth: np.ndarray | None = None  # (F, N) [m]: skin point -> bone (the local finger radius)
+    anchor: np.ndarray | None = None  # (N,) bool: the point is one of the two pad contacts
 
 
 def _unit(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -143,9 +154,13 @@ def _check_keypoints(keypoints) -> np.ndarray:
 
 
 def _keypoint_surface(kp: np.ndarray, n_p: np.ndarray, scale: np.ndarray, cfg: HandSurfaceConfig):
-    """Points, normals (F, N, 3) and part (N,) of the capsule surface model."""
+    """Points, normals (F, N, 3), part (N,) and depth (F, N) of the capsule surface model.
+
+    ``depth``: how far below the skin point its bone (capsule axis, palm plane) lies along the
+    normal, i.e. the local radius: ``point - depth * normal`` is the bone point.
+    """
     F = kp.shape[0]
-    pts, nrm, part = [], [], []
+    pts, nrm, part, dep = [], [], [], []
     alpha = np.linspace(0.0, 2.0 * np.pi, cfg.n_around, endpoint=False)
     ca, sa = np.cos(alpha), np.sin(alpha)
     ts = np.linspace(0.0, 1.0, cfg.n_along)
@@ -163,15 +178,18 @@ def _keypoint_surface(kp: np.ndarray, n_p: np.ndarray, scale: np.ndarray, cfg: H
             pts.append(p.reshape(F, -1, 3))
             nrm.append(np.broadcast_to(radial[:, None], p.shape).reshape(F, -1, 3))
             part += [label] * (p.shape[1] * p.shape[2])
+            dep.append(np.repeat(r[:, None], p.shape[1] * p.shape[2], axis=1))
             if k == 2:  # cap: two rings and the tip
                 for beta in (np.pi / 6.0, np.pi / 3.0):
                     d = np.cos(beta) * radial + np.sin(beta) * e1[:, None]
                     pts.append(b[:, None] + r[:, None, None] * d)
                     nrm.append(d)
                     part += [label] * cfg.n_around
+                    dep.append(np.repeat(r[:, None], cfg.n_around, axis=1))
                 pts.append((b + r[:, None] * e1)[:, None])
                 nrm.append(e1[:, None])
                 part.append(label)
+                dep.append(r[:, None])
     # palm sheet: wrist -> knuckle line, across the knuckles, on the palmar side
     nu, nv = cfg.palm_grid
     u = np.linspace(0.2, 1.0, nu)
@@ -188,6 +206,7 @@ def _keypoint_surface(kp: np.ndarray, n_p: np.ndarray, scale: np.ndarray, cfg: H
     pts.append(sheet.reshape(F, -1, 3))
     nrm.append(np.broadcast_to(n_p[:, None], (F, nu * nv, 3)))
     part += [PALM] * (nu * nv)
+    dep.append(np.repeat((cfg.palm_half_thickness * scale)[:, None], nu * nv, axis=1))
     # thenar: wrist -> thumb CMC
     a, b = kp[:, 0], kp[:, 1]
     e1, e2, e3 = _ring_frames(a, b, n_p)
@@ -197,7 +216,9 @@ def _keypoint_surface(kp: np.ndarray, n_p: np.ndarray, scale: np.ndarray, cfg: H
     pts.append(p.reshape(F, -1, 3))
     nrm.append(np.broadcast_to(radial[:, None], p.shape).reshape(F, -1, 3))
     part += [PALM] * (p.shape[1] * p.shape[2])
-    return np.concatenate(pts, axis=1), np.concatenate(nrm, axis=1), np.asarray(part, dtype=np.int64)
+    dep.append(np.repeat((cfg.thenar_radius * scale)[:, None], p.shape[1] * p.shape[2], axis=1))
+    return (np.concatenate(pts, axis=1), np.concatenate(nrm, axis=1), np.asarray(part, dtype=np.int64),
+            np.concatenate(dep, axis=1))
 
 
 def _bones():
@@ -210,7 +231,8 @@ def _bones():
 
 
 def _mesh_surface(kp: np.ndarray, vertices: np.ndarray):
-    """Normals (F, V, 3), part (F, V) and distal flag (F, V) of mesh vertices by nearest bone."""
+    """Normals (F, V, 3), part (F, V), distal flag (F, V) and depth (F, V) of mesh vertices by
+    nearest bone (depth: the vertex's distance from that bone, the local radius)."""
     bones = _bones()
     A = kp[:, [b[0] for b in bones]]  # (F, B, 3)
     B = kp[:, [b[1] for b in bones]]
@@ -225,7 +247,8 @@ def _mesh_surface(kp: np.ndarray, vertices: np.ndarray):
     normals = _unit(vertices - c)
     parts = np.array([b[2] for b in bones])[j]
     distal = np.array([b[3] for b in bones])[j]
-    return normals, parts, distal
+    depth = np.take_along_axis(dist, j[..., None], axis=2)[..., 0]
+    return normals, parts, distal, depth
 
 
 def _first_surface(coords: np.ndarray, radius: np.ndarray, mask: np.ndarray, cfg: HandSurfaceConfig) -> np.ndarray:
@@ -281,15 +304,16 @@ def hand_map(keypoints, side=None, vertices=None, config: HandSurfaceConfig = Ha
     n_p = palmar_normal(kp, side)
 
     if vertices is None:
-        pts, nrm, part = _keypoint_surface(kp, n_p, scale, config)
+        pts, nrm, part, depth = _keypoint_surface(kp, n_p, scale, config)
         part_f = np.broadcast_to(part, pts.shape[:2])
     else:
         pts = vertices
-        nrm, part_f, _ = _mesh_surface(kp, vertices)
+        nrm, part_f, _, depth = _mesh_surface(kp, vertices)
         part = part_f
-    # contacts: one distal capsule radius inside each tip keypoint, along the tip-to-tip line
-    r_t = _RADII[THUMB][2] * scale
-    r_i = _RADII[INDEX][2] * scale
+    # contacts: the fingertip pulp (``tip_skin``, the same on thumb and index) inside each tip
+    # keypoint, along the tip-to-tip line
+    r_t = config.tip_skin * scale
+    r_i = config.tip_skin * scale
     d = kp[:, 8] - kp[:, 4]
     tip_dist = np.linalg.norm(d, axis=-1)
     close = ok & (tip_dist < 1e-3)
@@ -298,6 +322,15 @@ def hand_map(keypoints, side=None, vertices=None, config: HandSurfaceConfig = Ha
     y = _unit(d)
     c_t = kp[:, 4] + r_t[:, None] * y
     c_i = kp[:, 8] - r_i[:, None] * y
+    anchor = np.zeros(pts.shape[1], dtype=bool)
+    if config.contact_points:
+        pts = np.concatenate([pts, c_t[:, None], c_i[:, None]], axis=1)
+        nrm = np.concatenate([nrm, y[:, None], -y[:, None]], axis=1)
+        depth = np.concatenate([depth, np.zeros((F, 2))], axis=1)
+        extra = np.array([THUMB, INDEX])
+        part = np.concatenate([part, extra]) if part.ndim == 1 else np.concatenate([part, np.broadcast_to(extra, (F, 2))], axis=1)
+        part_f = np.broadcast_to(part, pts.shape[:2])
+        anchor = np.concatenate([anchor, [True, True]])
     aperture = tip_dist - r_t - r_i
     c = 0.5 * (c_t + c_i)
     back = kp[:, list(_BACK_OF_HAND)].mean(axis=1)
@@ -325,13 +358,17 @@ def hand_map(keypoints, side=None, vertices=None, config: HandSurfaceConfig = Ha
     coords = sphere_coords(rel_s)
     mask = facing & ok[:, None] & np.all(np.isfinite(coords), axis=-1)
     if config.visibility_cell_deg > 0:
-        mask &= _first_surface(coords, np.linalg.norm(rel_s, axis=-1), mask, config)
+        # the pad contacts neither hide nor are hidden (they sit exactly on a cell boundary, λ = ½)
+        seen = _first_surface(coords, np.linalg.norm(rel_s, axis=-1), mask & ~anchor[None], config)
+        mask &= seen | anchor[None]
 
     nan = ~ok
+    bone = np.where(nan[:, None, None], np.nan, pts - depth[..., None] * nrm)
+    depth = np.where(nan[:, None], np.nan, depth)
     pts = np.where(nan[:, None, None], np.nan, pts)
     coords = np.where(nan[:, None, None], np.nan, coords)
     T_xs[nan] = np.nan
     aperture = np.where(ok, aperture, np.nan)
     c_t = np.where(ok[:, None], c_t, np.nan)
     c_i = np.where(ok[:, None], c_i, np.nan)
-    return HandMap(UGCSMap(pts, coords, part, mask), T_xs, aperture, c_t, c_i, ok, reason)
+    return HandMap(UGCSMap(pts, coords, part, mask), T_xs, aperture, c_t, c_i, ok, reason, bone, depth, anchor)

@@ -29,7 +29,8 @@ Energy (what Adam minimises, all terms in metres):
 
 ``E_smooth`` couples frames, so it runs as a second phase on the best start of each frame.
 ``ℓ`` turns a rotation difference into metres at the pads' lever arm; ``λ_s`` is in 1/m.
-The residual reported per frame is the plain mean distance of corresponding points [m].
+The residual reported per frame is E_match itself: the pair-weighted, ε-smoothed mean distance of
+corresponding points [m] (what Adam lowers; a few tenths of a mm below the plain mean distance).
 """
 from __future__ import annotations
 
@@ -63,9 +64,14 @@ class OptimizeConfig:
     limit_weight: float = 1000.0  # [1/m] κ
     width_min: float = 0.0  # [m]
     width_max: float = float(GRIPPER_MAX_OPENING)  # [m]
-    smooth_weight: float = 30.0  # [1/m] λ_s; 0 = off (the paper has no such term)
+    smooth_weight: float = 300.0  # [1/m] λ_s; 0 = off (the paper has no such term)
     smooth_lever: float = 0.05  # [m] ℓ
     smooth_steps: int = 30
+    smooth_order: int = 2  # 1: neighbours' differences (velocities); 2: second differences (accelerations)
+    smooth_lr: float = 0.01  # Adam step size of the smoothing phase [cm]
+    # [m] neighbours whose sphere frames are further apart than this are not coupled (a cut
+    # between recordings or a lost hand: no smoothing across it)
+    smooth_break: float = 0.03
     threads: int | None = None  # torch intra-op threads (None: leave as is)
 
     def __post_init__(self):
@@ -119,32 +125,39 @@ def _start_rotations(rng: np.random.Generator, n: int, spread_deg: float) -> np.
     return R
 
 
-def match_energy(R, t, w, gx, gs, gz, h, v, eps: float):
+def match_energy(R, t, w, gx, gs, gz, h, v, eps: float, off=None):
     """Mean smoothed distance (...,) of corresponding points; torch tensors (see module doc).
 
-    R (..., 3, 3), t (..., 3), w (...) [m]; gx, gs, gz (G,); h (..., G, 3); v (..., G).
+    R (..., 3, 3), t (..., 3), w (...) [m]; gx, gs, gz (G,); h (..., G, 3); v (..., G) weights;
+    ``off`` (..., G) [m] or None: each pad point pushed this much out of its pad, away from the
+    other pad (the radius of the finger whose bone point it is paired with).
     Written as broadcast products (no einsum): the fastest form on a CPU.
     """
     import torch
 
     gy = 0.5 * w[..., None] * gs  # (..., G)
+    if off is not None:
+        gy = gy + off * gs
     R = R[..., None, :, :]  # (..., 1, 3, 3)
     px = R[..., 0, 0] * gx + R[..., 0, 1] * gy + R[..., 0, 2] * gz + t[..., None, 0]
     py = R[..., 1, 0] * gx + R[..., 1, 1] * gy + R[..., 1, 2] * gz + t[..., None, 1]
     pz = R[..., 2, 0] * gx + R[..., 2, 1] * gy + R[..., 2, 2] * gz + t[..., None, 2]
     d2 = (px - h[..., 0]) ** 2 + (py - h[..., 1]) ** 2 + (pz - h[..., 2]) ** 2
     d = torch.sqrt(d2 + eps * eps) - eps
-    return (d * v).sum(-1) / v.sum(-1).clamp_min(1.0)
+    return (d * v).sum(-1) / v.sum(-1).clamp_min(1e-9)
 
 
 def optimize_gripper(h_s: np.ndarray, valid: np.ndarray, gripper, width0: np.ndarray,
-                     T_cs: np.ndarray | None = None, config: OptimizeConfig = OptimizeConfig()) -> OptimizeResult:
+                     T_cs: np.ndarray | None = None, config: OptimizeConfig = OptimizeConfig(),
+                     weight: np.ndarray | None = None, offset: np.ndarray | None = None) -> OptimizeResult:
     """Minimise the energy for F frames at once.
 
     ``h_s`` (F, G, 3): each gripper point's hand partner in {s} [m] (anything where ``valid`` (F, G)
     is False); ``gripper``: a :class:`~pipeline.grasp.gripper_surface.GripperSurface`;
     ``width0`` (F,) [m] the starting opening (the hand's aperture); ``T_cs`` (F, 4, 4): {s} in
     the camera, needed only for the smoothness term (frames given in time order).
+    ``weight`` (F, G): optional weight of each pair in E_match (default 1 where valid);
+    ``offset`` (F, G) [m]: optional pad offset of each pair (:func:`match_energy`; default 0).
     """
     import torch
 
@@ -181,12 +194,14 @@ def optimize_gripper(h_s: np.ndarray, valid: np.ndarray, gripper, width0: np.nda
     gs = torch.tensor(gripper.side, dtype=dt)
     gz = torch.tensor(gripper.z, dtype=dt)
     h = torch.tensor(np.where(valid[..., None], h_s, 0.0), dtype=dt)[:, None]  # (F, 1, G, 3)
-    v = torch.tensor(valid, dtype=dt)[:, None]  # (F, 1, G)
+    wv = valid.astype(np.float64) if weight is None else np.where(valid, np.asarray(weight, dtype=np.float64), 0.0)
+    v = torch.tensor(wv, dtype=dt)[:, None]  # (F, 1, G)
+    off = None if offset is None else torch.tensor(np.where(valid, offset, 0.0), dtype=dt)[:, None]
     kappa, wmin, wmax = cfg.limit_weight, cfg.width_min, cfg.width_max
 
     def energy(r6_, t_, w_):
         w_m = w_ * _CM
-        E = match_energy(rotation_from_6d(r6_), t_ * _CM, w_m, gx, gs, gz, h, v, cfg.eps)
+        E = match_energy(rotation_from_6d(r6_), t_ * _CM, w_m, gx, gs, gz, h, v, cfg.eps, off)
         lim = torch.relu(wmin - w_m) ** 2 + torch.relu(w_m - wmax) ** 2
         return E + kappa * lim, E
 
@@ -211,12 +226,12 @@ def optimize_gripper(h_s: np.ndarray, valid: np.ndarray, gripper, width0: np.nda
     with torch.no_grad():
         R = rotation_from_6d(r6_b[:, None])[:, 0]
         total, _ = energy(r6_b[:, None], t_b[:, None], w_b[:, None])
-        # plain mean distance (no ε) for the residual
         wm = (w_b * _CM)[:, None]
-        g = torch.stack([gx.expand(F, G), 0.5 * wm * gs, gz.expand(F, G)], -1)
+        gy = 0.5 * wm * gs + (0.0 if off is None else off[:, 0] * gs)
+        g = torch.stack([gx.expand(F, G), gy, gz.expand(F, G)], -1)
         p = torch.einsum("fij,fgj->fgi", R, g) + (t_b * _CM)[:, None]
-        d = torch.linalg.norm(p - h[:, 0], dim=-1)
-        resid = (d * v[:, 0]).sum(-1) / v[:, 0].sum(-1).clamp_min(1.0)
+        d = torch.sqrt(((p - h[:, 0]) ** 2).sum(-1) + cfg.eps ** 2) - cfg.eps
+        resid = (d * v[:, 0]).sum(-1) / v[:, 0].sum(-1).clamp_min(1e-9)  # weighted as in E_match
     T_se = np.zeros((F, 4, 4))
     T_se[:, :3, :3] = R.double().numpy()
     T_se[:, :3, 3] = (t_b * _CM).double().numpy()
@@ -235,17 +250,26 @@ def _smooth_phase(r6_b, t_b, w_b, energy, T_cs: np.ndarray, cfg: OptimizeConfig)
     r6_b = r6_b.clone().requires_grad_(True)
     t_b = t_b.clone().requires_grad_(True)
     w_b = w_b.clone().requires_grad_(True)
-    opt = torch.optim.Adam([r6_b, t_b, w_b], lr=cfg.lr_final * 2.0)
+    opt = torch.optim.Adam([r6_b, t_b, w_b], lr=cfg.smooth_lr)
     lam, lever = cfg.smooth_weight, cfg.smooth_lever
+    jump = np.linalg.norm(T_cs[1:, :3, 3] - T_cs[:-1, :3, 3], axis=-1)
+    links = torch.tensor(jump <= cfg.smooth_break, dtype=dt)  # (F-1,) neighbours coupled
     for _ in range(cfg.smooth_steps):
         opt.zero_grad(set_to_none=True)
         total, _ = energy(r6_b[:, None], t_b[:, None], w_b[:, None])
         R = rotation_from_6d(r6_b)
         R_ce = Rc @ R
         t_ce = torch.einsum("fij,fj->fi", Rc, t_b * _CM) + tc
-        dtr = ((t_ce[1:] - t_ce[:-1]) ** 2).sum(-1)
-        drot = ((R_ce[1:] - R_ce[:-1]) ** 2).sum((-1, -2))
-        smooth = lam * (dtr + 0.5 * lever * lever * drot).mean()
-        (total.sum() + smooth * (R.shape[0] - 1)).backward()
+        if cfg.smooth_order == 2 and R.shape[0] > 2:  # accelerations: constant velocity is free
+            dt_ = t_ce[2:] - 2.0 * t_ce[1:-1] + t_ce[:-2]
+            dR_ = R_ce[2:] - 2.0 * R_ce[1:-1] + R_ce[:-2]
+        else:  # velocities
+            dt_ = t_ce[1:] - t_ce[:-1]
+            dR_ = R_ce[1:] - R_ce[:-1]
+        link = links if dt_.shape[0] == links.shape[0] else links[1:] * links[:-1]
+        dtr = (dt_ ** 2).sum(-1) * link
+        drot = (dR_ ** 2).sum((-1, -2)) * link
+        smooth = lam * (dtr + 0.5 * lever * lever * drot).sum()
+        (total.sum() + smooth).backward()
         opt.step()
     return r6_b.detach(), t_b.detach(), w_b.detach()

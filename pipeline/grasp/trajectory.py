@@ -24,6 +24,7 @@ from .gripper_surface import GripperSurface, fetch_gripper_surface
 from .hand_surface import HandMap, HandSurfaceConfig, hand_map
 from .io import HandTrack
 from .optimize import OptimizeConfig, optimize_gripper
+from .ugcs import INDEX, MIDDLE, THUMB
 
 
 class FrameStatus(str, enum.Enum):
@@ -81,14 +82,37 @@ class TransferResult:
                 "events": self.events.to_dict(), "seconds": self.seconds}
 
 
-def _gather_pairs(hm: HandMap, corr_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Hand partner of each gripper point in {s}: (F, G, 3) and validity (F, G)."""
+def hand_sides(part: np.ndarray) -> np.ndarray:
+    """Side label of hand points for the correspondences: -1 thumb, +1 index / middle, 0 other."""
+    return np.where(part == THUMB, -1, np.where((part == INDEX) | (part == MIDDLE), 1, 0))
+
+
+def _gather_pairs(hm: HandMap, corr_idx: np.ndarray, gripper: GripperSurface,
+                  cfg: CorrespondenceConfig | None = None):
+    """Hand partner of each gripper point in {s} (F, G, 3), validity (F, G), weight (F, G) and
+    pad offset (F, G) [m] (``CorrespondenceConfig.bone_offset`` / ``contact_sigma``)."""
+    cfg = cfg or CorrespondenceConfig()
     valid = corr_idx >= 0
     f = np.arange(corr_idx.shape[0])[:, None]
-    p = hm.map.points[f, np.where(valid, corr_idx, 0)]  # (F, G, 3) camera
+    i = np.where(valid, corr_idx, 0)
+    skin = hm.map.points[f, i]  # (F, G, 3) camera
+    if cfg.bone_offset and hm.bone is not None:
+        p, off = hm.bone[f, i], hm.depth[f, i]
+    else:
+        p, off = skin, np.zeros(valid.shape)
+    if cfg.contact_sigma > 0:
+        contact = np.where((gripper.side < 0)[None, :, None], hm.contact_thumb[:, None], hm.contact_index[:, None])
+        d2 = np.sum((skin - contact) ** 2, axis=-1)
+        weight = np.exp(-0.5 * d2 / cfg.contact_sigma ** 2)
+    else:
+        weight = np.ones(valid.shape)
+    if hm.anchor is not None and np.any(hm.anchor):
+        weight = np.where(hm.anchor[i], cfg.anchor_weight, weight)
+    weight = np.where(valid, np.nan_to_num(weight), 0.0)
+    off = np.where(valid, np.nan_to_num(off), 0.0)
     R = hm.T_xs[:, :3, :3]
     c = hm.T_xs[:, :3, 3]
-    return np.einsum("fgi,fij->fgj", p - c[:, None], R), valid
+    return np.einsum("fgi,fij->fgj", p - c[:, None], R), valid, weight, off
 
 
 def transfer(hands: HandTrack, config: TransferConfig = TransferConfig(),
@@ -120,8 +144,21 @@ def transfer(hands: HandTrack, config: TransferConfig = TransferConfig(),
                      f"> {config.max_aperture * 100:.1f} cm")
     ok &= ~too_open
 
-    corr = mutual_nearest(hm.map.coords, hm.map.mask & ok[:, None], gripper.coords, config.correspondence)
-    h_s, valid = _gather_pairs(hm, corr.hand_index)
+    sides = (hand_sides(hm.map.part), gripper.side) if config.correspondence.by_side else (None, None)
+    mask = hm.map.mask & ok[:, None]
+    anchors = np.flatnonzero(hm.anchor) if hm.anchor is not None else np.zeros(0, dtype=int)
+    n_c = gripper.num_points - gripper.centres if gripper.centres and anchors.size == 2 else gripper.num_points
+    if n_c < gripper.num_points:
+        # the two pad contacts pair with the two pad centres by construction (equal coordinates);
+        # the rest by mutual nearest neighbours (a tie must not decide the anchors' partners)
+        mask[:, anchors] = False
+        sides = (sides[0], None if sides[1] is None else sides[1][:n_c])
+    corr = mutual_nearest(hm.map.coords, mask, gripper.coords[:n_c], config.correspondence, *sides)
+    hand_index = corr.hand_index
+    if n_c < gripper.num_points:
+        fixed = np.where(hm.map.mask[:, anchors] & ok[:, None], anchors[None], -1)
+        hand_index = np.concatenate([hand_index, fixed], axis=1)
+    h_s, valid, weight, offset = _gather_pairs(hm, hand_index, gripper, config.correspondence)
     n_thumb = (valid & (gripper.side < 0)[None]).sum(-1)
     n_finger = (valid & (gripper.side > 0)[None]).sum(-1)
     few = ok & ((n_thumb < config.correspondence.min_pairs_per_side) | (n_finger < config.correspondence.min_pairs_per_side))
@@ -132,7 +169,8 @@ def transfer(hands: HandTrack, config: TransferConfig = TransferConfig(),
     t_corr = time.perf_counter()
 
     idx = np.flatnonzero(ok)
-    res = optimize_gripper(h_s[idx], valid[idx], gripper, hm.aperture[idx], hm.T_xs[idx], config.optimize)
+    res = optimize_gripper(h_s[idx], valid[idx], gripper, hm.aperture[idx], hm.T_xs[idx], config.optimize,
+                           weight[idx], offset[idx])
     T_ce = np.full((F, 4, 4), np.nan)
     width = np.full(F, np.nan)
     residual = np.full(F, np.nan)
@@ -153,7 +191,7 @@ def transfer(hands: HandTrack, config: TransferConfig = TransferConfig(),
     seconds = {"map": t_map - t0, "correspondence": t_corr - t_map, "optimize": res.seconds,
                "total": t_end - t0}
     return TransferResult(T_ce, width, residual, ok, status.astype(str), reason.astype(str), hm.aperture,
-                          corr.count(), hm.T_xs, events, "ugcs", seconds)
+                          (hand_index >= 0).sum(-1), hm.T_xs, events, "ugcs", seconds)
 
 
 def transfer_baseline(hands: HandTrack, config: TransferConfig = TransferConfig(),

@@ -13,7 +13,20 @@ warm-up, medians over ``--repeats``:
 
 Errors against the scene's ideal ``T_ce``: pad-centre position [m] and approach-axis angle [deg]
 (gripper_link x), medians over the frames each method marked ok; the opening's error; grasp and
-release frames from the aperture against the truth. One row per (method, noise); the ugcs row
+release frames from the aperture against the truth.
+
+Two truths. ``kp`` (the scene's ``T_we``, ``pipeline.synth.hand.gripper_pose_from_keypoints``):
+pad centre at the midpoint of the thumb and index *tip keypoints*, axes of the pinch frame (x
+from the back-of-hand keypoints towards that midpoint). It is defined from the same two tip
+keypoints the baseline puts its pad centre between (baseline position error exactly 0 on clean
+keypoints, by construction) and from the same back-of-hand axis the UGCS sphere frame uses.
+``obj`` (held frames only, grasp..release): the pads on the manipulated object's faces at its
+grasp point, ``T_c_o(i) · T_o_pinch · tilt(grasp_tilt)`` with the object's ``grasp_width``
+(``T_o_pinch`` / ``grasp_width`` are in truth.json), independent of any keypoint. Rows carry
+``*_kp`` (all frames) and ``*_obj`` (held frames) errors; ``pos_err_m_median`` /
+``axis_err_deg_median`` are the ``kp`` ones. ``--noise`` 0.004 per coordinate is a mean 3D
+keypoint error of 6.4 mm, about HaMeR's Procrustes-aligned error (PA-MPJPE ~6 mm on FreiHAND);
+0.008 (12.8 mm) is about its error without the alignment. One row per (method, noise); the ugcs row
 says whether 400 frames took at most 2 s (``pass``). ``cold_seconds``: the first call in the
 process (torch's start-up included).
 """
@@ -29,7 +42,7 @@ def add_arguments(p) -> None:
     p.add_argument("--tasks", default="move_box,box_on_plate,toy_in_bin,bottle_on_shelf")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--frames", type=int, default=100, help="frames per task (default 100: 400 in all)")
-    p.add_argument("--noise", default="0,0.004", help="comma-separated keypoint noise σ [m]")
+    p.add_argument("--noise", default="0,0.004,0.008", help="comma-separated keypoint noise σ [m]")
     p.add_argument("--repeats", type=int, default=5, help="timed runs of ugcs and baseline (median)")
     p.add_argument("--paper-repeats", type=int, default=1, help="timed runs of the paper setting")
     p.add_argument("--methods", default="ugcs,baseline,paper")
@@ -38,9 +51,10 @@ def add_arguments(p) -> None:
 def _scenes(tasks, seed: int, frames: int):
     import numpy as np
 
+    from pipeline.geometry import make_T, so3_exp
     from pipeline.synth import SynthConfig, plan_scene
 
-    kp, T, W, ev = [], [], [], []
+    kp, T, W, ev, TO, WO, HELD = [], [], [], [], [], [], []
     for task in tasks:
         plan = plan_scene(task, seed, SynthConfig(frames=frames, check_reach=False))
         T_cw = np.linalg.inv(plan.robot["demo"]["T_wc"])
@@ -48,7 +62,18 @@ def _scenes(tasks, seed: int, frames: int):
         T.append(np.einsum("ij,fjk->fik", T_cw, plan.T_we))
         W.append(plan.gripper_width)
         ev.append((plan.grasp_frame, plan.release_frame, plan.hand.side))
-    return kp, T, W, ev
+        # object-based truth: the pads on the object's faces at its grasp point (held frames)
+        obj = plan.inst.manipulated
+        tilt = make_T(so3_exp(np.array([0.0, plan.inst.grasp_tilt, 0.0])))
+        T_co = np.einsum("ij,fjk->fik", T_cw, plan.T_wo_demo[:, 0])
+        T_obj = T_co @ obj.T_o_pinch @ tilt
+        T_obj[:, :3, 3] -= T_obj[:, :3, :3] @ np.asarray(plan.pad_center_e, dtype=np.float64)
+        held = np.zeros(frames, dtype=bool)
+        held[plan.grasp_frame:plan.release_frame + 1] = True
+        TO.append(T_obj)
+        WO.append(np.full(frames, obj.grasp_width))
+        HELD.append(held)
+    return kp, T, W, ev, TO, WO, HELD
 
 
 def _errors(T_est, T_true):
@@ -75,7 +100,13 @@ def run_bench_transfer(args) -> list[dict]:
     tasks = [t for t in args.tasks.split(",") if t]
     methods = [m for m in args.methods.split(",") if m]
     noises = [float(x) for x in args.noise.split(",") if x != ""]
-    kp_list, T_list, W_list, ev_list = _scenes(tasks, args.seed, args.frames)
+    kp_list, T_list, W_list, ev_list, TO_list, WO_list, held_list = _scenes(tasks, args.seed, args.frames)
+    T_obj = np.concatenate(TO_list)
+    W_obj = np.concatenate(WO_list)
+    held = np.concatenate(held_list)
+    # how far apart the two truths are on the held frames
+    d_pos, d_ax, _ = _errors(np.concatenate(T_list)[held], T_obj[held])
+    truth_gap = {"pos_m_max": float(d_pos.max()), "axis_deg_max": float(d_ax.max())}
     T_true = np.concatenate(T_list)
     W_true = np.concatenate(W_list)
     F = len(T_true)
@@ -123,6 +154,8 @@ def run_bench_transfer(args) -> list[dict]:
                 else:
                     ev_err += [n, n]
                 start += n
+            pos_o, ax_o, ok_o = _errors(res.T_ce[held], T_obj[held])
+            werr_o = np.abs(res.width[held][ok_o] - W_obj[held][ok_o])
             sec = statistics.median(times[m])
             cfg = configs[m].optimize
             row = {
@@ -130,6 +163,10 @@ def run_bench_transfer(args) -> list[dict]:
                 "pos_err_m_median": float(np.median(pos)), "pos_err_m_p90": float(np.percentile(pos, 90)),
                 "axis_err_deg_median": float(np.median(ax)), "axis_err_deg_p90": float(np.percentile(ax, 90)),
                 "width_err_m_median": float(np.median(werr)),
+                "pos_err_m_median_kp": float(np.median(pos)), "axis_err_deg_median_kp": float(np.median(ax)),
+                "held_frames": int(held.sum()), "ok_held_frames": int(ok_o.sum()),
+                "pos_err_m_median_obj": float(np.median(pos_o)), "axis_err_deg_median_obj": float(np.median(ax_o)),
+                "width_err_m_median_obj": float(np.median(werr_o)), "truth_gap_kp_vs_obj": truth_gap,
                 "event_frame_err_median": float(np.median(ev_err)),
                 "seconds_per_frame": sec / F, "seconds_total": sec, "runs": len(times[m]),
                 "setting": ("tips + palm axis" if m == "baseline" else
@@ -145,7 +182,9 @@ def run_bench_transfer(args) -> list[dict]:
             print(f"{r['method']:8s} noise {r['noise_m'] * 1000:3.0f} mm: {r['ok_frames']}/{r['frames']} ok, "
                   f"pos {r['pos_err_m_median'] * 1000:5.1f} mm (p90 {r['pos_err_m_p90'] * 1000:5.1f}), "
                   f"axis {r['axis_err_deg_median']:5.1f} deg (p90 {r['axis_err_deg_p90']:5.1f}), "
-                  f"width {r['width_err_m_median'] * 1000:4.1f} mm, events ±{r['event_frame_err_median']:.0f} fr, "
+                  f"width {r['width_err_m_median'] * 1000:4.1f} mm | obj truth ({r['ok_held_frames']} held): "
+                  f"pos {r['pos_err_m_median_obj'] * 1000:5.1f} mm, axis {r['axis_err_deg_median_obj']:5.1f} deg, "
+                  f"width {r['width_err_m_median_obj'] * 1000:4.1f} mm | events ±{r['event_frame_err_median']:.0f} fr, "
                   f"{r['seconds_per_frame'] * 1000:7.3f} ms/frame ({r['seconds_total']:.2f} s, {r['runs']} runs) "
                   f"[{r['setting']}]")
     return rows
