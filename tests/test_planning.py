@@ -257,3 +257,30 @@ def test_batched_ik_reaches_fk_targets(robot):
     _, c = ik_batch(robot.kin, robot.goal, robot.kin.fk(Q), Q + rng.normal(0, 0.05, Q.shape),
                      robot.lower, robot.upper, iters=30)
     assert np.all(c < robot.goal.m * 1e-8)
+
+
+@pytest.mark.parametrize("n", [100, 400])
+def test_base_move_bench_case_plans_accurately(robot, n):
+    """The bench's base-move case (the task 0.6 m ahead, turned 0.4 rad), which the paper's
+    Stage I cost alone places at the edge of reach (a straight arm, then a wrist flip in
+    Stage II): it plans, with every waypoint tracked, from a base with reach margin."""
+    from pipeline.planning.stage1 import ReachModel
+
+    T = planar_T(0.6, 0.3, 0.4)[None] @ hand_like_reference(n)
+    p = plan(PlanRequest.build(T, grasp_index=0, release_index=n - 1), "hrt1", fixed_base=False, robot=robot)
+    assert p.stage2.status.value in ("success", "max_iterations")
+    assert p.metrics.e_trans <= 2e-3 and p.metrics.e_rot <= 0.02
+    assert np.max(p.stage2.trans_err) <= 5e-3
+    reach = ReachModel.from_kinematics(robot.kin, p.stage1.T_bx[None] @ p.stage2.T_target, 1.0)
+    d, _ = reach.distance(np.asarray(p.base))
+    assert d.max() <= 0.97 * reach.max_reach  # the hinge at 0.95, stretched ~1 mm at most
+
+
+def test_warm_start_unwraps_continuous_joints(robot):
+    from pipeline.planning.stage2 import unwrap_toward
+
+    q = np.array([0.1, 0.2, 3.0, 0.3, -3.0, 0.4, 6.0])
+    ref = np.array([0.1, 0.2, -3.2, 0.3, 3.2, 0.4, -0.2])
+    u = unwrap_toward(q, ref, robot.lower, robot.upper)
+    np.testing.assert_allclose(u, [0.1, 0.2, 3.0 - 2 * np.pi, 0.3, -3.0 + 2 * np.pi, 0.4, 6.0 - 2 * np.pi])
+    np.testing.assert_allclose(robot.kin.fk(u[None]), robot.kin.fk(q[None]), atol=1e-12)

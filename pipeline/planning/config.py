@@ -80,13 +80,27 @@ class Stage1Config:
     bounds_margin: float = 1.0  # [m] ours: x_min, x_max = scene cloud xy extent ± this
     floor_z: float = 0.05  # [m] points below this height are floor, ignored by the footprint
     tol: float = 1e-3  # [-] relative decrease (actual and GN-predicted) that stops the solver
+    abs_tol: float = 1e-6  # [cost] ours: ... or this absolute decrease: λ_effort · (1 cm)², what
+    #                        a base 1 cm off costs (a task reachable from the current base has
+    #                        an optimum of cost ~0, where a relative test never stops the solver)
+    lambda_reach: float = 1.0  # [cost] / [m²] ours: reach-margin hinge weight (see below)
+    reach_fraction: float = 0.95  # [-] ours: a sample's shoulder-to-wrist distance beyond this
+    #                               fraction of the straight arm's is penalised (stage1.ReachModel):
+    #                               the paper's cost alone puts the base at the edge of reach
+    #                               (λ_effort pulls it back until the arm is straight and singular),
+    #                               where Stage II cannot follow the path between samples. 0.95
+    #                               ≈ elbow bent ≥ 0.63 rad; the weight lets λ_effort's pull
+    #                               (≤ 0.02 / m) stretch a hinge by ~1 mm only, and it is 0
+    #                               wherever the task is within comfortable reach
     joint_margin: float = 0.0  # [rad] ours, off: Stage I keeps the sampled arm configurations this
     #                            far inside the joint limits (0.1 and 0.2 tried: they move the
     #                            optimum to other, costlier bases and do not fix every case)
 
     def __post_init__(self):
-        for n in ("lambda_effort", "lambda_goal", "base_radius", "bounds_margin", "joint_margin"):
-            _positive(f"Stage1Config.{n}", getattr(self, n), allow_zero=n in ("lambda_effort", "joint_margin"))
+        for n in ("lambda_effort", "lambda_goal", "base_radius", "bounds_margin", "joint_margin",
+                  "lambda_reach", "reach_fraction"):
+            _positive(f"Stage1Config.{n}", getattr(self, n),
+                      allow_zero=n in ("lambda_effort", "joint_margin", "lambda_reach"))
         if self.n_samples < 1 or self.max_iterations < 1 or self.n_starts < 1:
             raise InputError("Stage1Config: n_samples, max_iterations and n_starts must be >= 1")
 

@@ -73,6 +73,7 @@ class ArmKinematics:
         K = np.array([_skew(w) for w in self.axes])
         # exp([w] q) = I + sin q K + (1 - cos q) K²; t = o - R o = -(sin q K o + (1 - cos q) K² o)
         object.__setattr__(self, "_K", K)
+        object.__setattr__(self, "_I3", np.eye(3))
         object.__setattr__(self, "_K2", K @ K)
         object.__setattr__(self, "_Ko", np.einsum("jab,jb->ja", K, self.points))
         object.__setattr__(self, "_K2o", np.einsum("jab,jb->ja", K @ K, self.points))
@@ -119,24 +120,27 @@ class ArmKinematics:
         """
         Q = np.atleast_2d(np.asarray(Q, dtype=np.float64))
         B, n = Q.shape
+        # every joint's own motion e^{[S_j] q_j} at once: R_j = I + sin q K + (1 - cos q) K²,
+        # t_j = o - R_j o = -(sin q K o + (1 - cos q) K² o) ...
+        S, C = np.sin(Q)[:, :, None, None], (1.0 - np.cos(Q))[:, :, None, None]
+        R = self._I3 + S * self._K + C * self._K2  # (B, n, 3, 3)
+        t = -(S[..., 0] * self._Ko + C[..., 0] * self._K2o)  # (B, n, 3)
+        # ... then the products (few, large numpy calls: small ones are overhead-bound)
         G = np.empty((B, n + 1, 4, 4))
         G[:, :, 3, :3] = 0.0
         G[:, :, 3, 3] = 1.0
         G[:, 0, :3, :3] = np.eye(3)
         G[:, 0, :3, 3] = 0.0
-        W = np.empty((B, n, 3))
-        O = np.empty((B, n, 3))
-        S, C = np.sin(Q), 1.0 - np.cos(Q)
-        for j in range(n):
-            s, c = S[:, j, None], C[:, j, None]
-            Rj = np.eye(3) + s[:, :, None] * self._K[j] + c[:, :, None] * self._K2[j]
-            tj = -(s * self._Ko[j] + c * self._K2o[j])  # o - R o
-            Rp, tp = G[:, j, :3, :3], G[:, j, :3, 3]
-            # axis j is moved by joints 1..j-1 only
-            W[:, j] = Rp @ self.axes[j]
-            O[:, j] = Rp @ self.points[j] + tp
-            G[:, j + 1, :3, :3] = Rp @ Rj
-            G[:, j + 1, :3, 3] = (Rp @ tj[:, :, None])[:, :, 0] + tp
+        G[:, 1, :3, :3] = R[:, 0]
+        G[:, 1, :3, 3] = t[:, 0]
+        for j in range(1, n):
+            Rp = G[:, j, :3, :3]
+            G[:, j + 1, :3, :3] = Rp @ R[:, j]
+            G[:, j + 1, :3, 3] = (Rp @ t[:, j, :, None])[:, :, 0] + G[:, j, :3, 3]
+        # axis j and a point on it are moved by joints 1..j-1 only
+        Rp = G[:, :n, :3, :3]
+        W = (Rp @ self.axes[:, :, None])[..., 0]
+        O = (Rp @ self.points[:, :, None])[..., 0] + G[:, :n, :3, 3]
         return G, W, O
 
     def fk(self, Q: np.ndarray) -> np.ndarray:

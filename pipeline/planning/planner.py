@@ -128,10 +128,11 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
         raise InputError(f"q_start: joint {robot.joint_names[j]} = {q_start[j]:.4f} rad is outside "
                          f"[{robot.lower[j]:.4f}, {robot.upper[j]:.4f}]")
     t = time.perf_counter()
+    refined = refine_reference(request.T_be, request.grasp_index, request.release_index, config.refine)
     if method == "ik":  # DITTO executes the raw reference: no outlier removal, no smoothing
         ref = RefineResult(T_be=request.T_be.copy(), kept_indices=np.arange(len(request.T_be)), dropped=())
     else:
-        ref = refine_reference(request.T_be, request.grasp_index, request.release_index, config.refine)
+        ref = refined
     seconds["refine"] = time.perf_counter() - t
 
     # Stage I
@@ -144,8 +145,9 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
             T_s1 = np.concatenate([standoff_pose(ref.T_be[0], config.stage2.standoff)[None], ref.T_be])
             stage1 = paper_stage1(robot, T_s1, q_start, config.stage1, request.points_b)
         else:
-            # the standoff is a Stage II target too: it is one of Stage I's samples (ours)
-            T_s1 = np.concatenate([standoff_pose(ref.T_be[0], config.stage2.standoff)[None], ref.T_be])
+            # the standoff is a Stage II target too: it is one of Stage I's samples (ours); ik
+            # takes hrt1's base, so its Stage I runs on the refined reference as hrt1's does
+            T_s1 = np.concatenate([standoff_pose(refined.T_be[0], config.stage2.standoff)[None], refined.T_be])
             stage1 = solve_stage1(robot.kin, robot.goal, T_s1, q_start, robot.lower, robot.upper,
                                   config.stage1, request.points_b)
         seconds["stage1"] = stage1.stats.seconds
@@ -163,10 +165,13 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
     # Stage II
     kept = ref.kept_indices
     if method == "hrt1":
+        # Stage I's samples are rows of [standoff, refined poses]: the same rows as Stage II's nodes
+        # (ref is the refined reference for hrt1)
+        seeds = None if stage1 is None else dict(zip(stage1.sample_indices.tolist(), stage1.q_samples))
         s2 = solve_stage2(robot.kin, robot.goal, T_target, dt, q_start, robot.lower, robot.upper,
                           robot.vlim, config.stage2, spheres=robot.spheres, field=field,
                           ref_indices=kept, raise_on_failure=raise_on_failure,
-                          ik_fallback=_ik_fallback(robot))
+                          ik_fallback=_ik_fallback(robot), seeds=seeds)
     elif method == "paper":
         from .baselines import paper_stage2
 

@@ -13,7 +13,13 @@ base frame {b}, and the new base {x} at T_bx = planar(x, y, θ):
 λ_effort = 0.01, λ_goal = 1. Bounds x_min, x_max: the scene cloud's xy extent in {b}, widened by
 ``bounds_margin`` (the base stays where the camera has seen the scene). Ours, added: a hinge on
 the base footprint's clearance to the scene's non-floor points (a circle of ``base_radius``),
-so the chosen base is not inside the table.
+so the chosen base is not inside the table. Ours, added: a reach-margin hinge
+(:class:`ReachModel`, ``lambda_reach`` · Σ_k max(0, d_k − 0.95 · d_max)², d_k the shortest
+shoulder-to-wrist distance of sample k from the base, d_max the straight arm's). The paper's
+cost alone puts the base at the edge of reach (λ_effort pulls it back until the arm is
+straight): there the arm is singular, the noisy poses between the samples are partly out of
+reach and Stage II fails (wrist flips, rows left unreached). The hinge is zero wherever the
+task is within comfortable reach, so it changes nothing else.
 
 Solver (ours), built so that the answer does not depend on the start and costs a few tens of
 milliseconds:
@@ -32,7 +38,10 @@ milliseconds:
    while the arm compensates; only λ_effort = 0.01 tilts it), where plain LM crawls with tiny
    steps. So after each joint step the arms are *re-projected* onto the valley floor for the
    new base by two batched IK iterations (variable projection: the step is judged by the cost
-   with the arms re-solved), which lets the base take long steps along the valley.
+   with the arms re-solved), which lets the base take long steps along the valley. It stops on
+   a relative decrease below ``tol`` (actual and Gauss–Newton-predicted) or an absolute one
+   below ``abs_tol`` (a task reachable from where the robot stands has an optimum of cost ~0,
+   approached linearly, where a relative test alone ran the full 100 iterations).
 """
 from __future__ import annotations
 
@@ -55,6 +64,59 @@ REACH = 0.75  # [m] horizontal distance base -> gripper of a comfortable Fetch a
 SCREEN_ITERATIONS = 10  # [-] batched IK iterations of the screening of the starts
 
 
+class ReachModel:
+    """Reach margin of the sampled targets from a base pose (ours, Stage I only).
+
+    The Fetch arm's shoulder-lift, elbow and wrist-flex joints have all their link offsets in
+    the arm's plane, which contains the shoulder-pan axis. So the distance from the
+    shoulder-lift joint to the wrist-flex joint is a function of the elbow angle alone, largest
+    (``max_reach`` = upper arm + forearm) with the arm straight, where the arm is singular. For a
+    target pose, the wrist-flex point is w = p − ``wrist`` · x_gripper (the wrist-roll axis is
+    the gripper's x axis) and the shoulder-lift joint, ``offset`` from the pan axis and aimed at
+    w by the pan joint, is at best
+
+        d = sqrt((ρ − offset)² + (w_z − z_shoulder)²),   ρ = horizontal distance pan axis → w,
+
+    away from it: a target with d > max_reach cannot be reached from that base, and one with d
+    near it only with an almost straight, singular arm. The reach hinge is
+    max(0, d − ``reach_fraction`` · max_reach) per sample; it depends on the base only.
+    """
+
+    def __init__(self, pan_xy, offset, z_shoulder, wrist_len, max_reach, W_b, fraction):
+        self.pan_xy, self.offset, self.z_shoulder = pan_xy, offset, z_shoulder
+        self.W_b, self.limit = W_b, fraction * max_reach
+        self.max_reach, self.wrist_len = max_reach, wrist_len
+
+    @classmethod
+    def from_kinematics(cls, kin: ArmKinematics, T_ref: np.ndarray, fraction: float) -> ReachModel:
+        P = kin.points
+        pan_axis = kin.axes[0]
+        r1 = P[1] - P[0]
+        offset = float(np.linalg.norm(r1 - (r1 @ pan_axis) * pan_axis))
+        max_reach = float(np.linalg.norm(P[5] - P[1]))  # arm straight at q = 0
+        wrist_len = float(np.linalg.norm(kin.M[:3, 3] - P[5]))
+        W_b = T_ref[:, :3, 3] - wrist_len * T_ref[:, :3, 0]
+        return cls(P[0, :2].copy(), offset, float(P[1, 2]), wrist_len, max_reach, W_b, fraction)
+
+    def distance(self, base) -> tuple[np.ndarray, np.ndarray]:
+        """Shoulder-to-wrist distances d (N,) of the samples from ``base`` and dd/dbase (N, 3)."""
+        c, s = np.cos(base[2]), np.sin(base[2])
+        Rp = np.array([c * self.pan_xy[0] - s * self.pan_xy[1], s * self.pan_xy[0] + c * self.pan_xy[1]])
+        v = self.W_b[:, :2] - (base[:2] + Rp)  # pan axis -> wrist, horizontal, in {b}
+        rho = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+        u = v / rho[:, None]
+        dz = self.W_b[:, 2] - self.z_shoulder
+        d = np.maximum(np.hypot(rho - self.offset, dz), 1e-9)
+        drho = np.empty((len(v), 3))
+        drho[:, :2] = -u
+        drho[:, 2] = -(u[:, 0] * -Rp[1] + u[:, 1] * Rp[0])  # d(R p)/dθ = e_z × R p
+        return d, ((rho - self.offset) / d)[:, None] * drho
+
+    def residual(self, base) -> tuple[np.ndarray, np.ndarray]:
+        d, J = self.distance(base)
+        return d - self.limit, J
+
+
 class _BaseProblem:
     def __init__(self, kin, goal, T_ref, lower, upper, cfg: Stage1Config, points_b):
         self.kin, self.goal, self.cfg = kin, goal, cfg
@@ -74,6 +136,7 @@ class _BaseProblem:
             c = T_ref[:, :2, 3].mean(0)
             self.box = (c - 2.0, c + 2.0)  # no scene: only keep the base near the task
         self.box = (np.minimum(self.box[0], 0.0), np.maximum(self.box[1], 0.0))
+        self.reach = ReachModel.from_kinematics(kin, T_ref, cfg.reach_fraction)
 
     def project(self, z):
         z = z.copy()
@@ -89,15 +152,37 @@ class _BaseProblem:
         b[2] = np.clip(b[2], -np.pi, np.pi)
         return b
 
-    def base_cost(self, base):
-        """λ_effort ‖x‖² + the footprint hinge (the base-only part of the cost)."""
-        c = self.cfg.lambda_effort * float(base @ base)
+    def base_terms(self, base):
+        """The base-only part of the cost (λ_effort ‖x‖², the footprint hinge, the reach hinge)
+        and its gradient gb (3,) and Gauss–Newton block Hbb (3, 3) (cost = Σ r², g = Jᵀr, H = JᵀJ)."""
+        cfg = self.cfg
+        le = cfg.lambda_effort
+        cost = le * float(base @ base)
+        gb = le * base
+        Hbb = le * np.eye(3)
         if self.tree is not None:
-            rad = self.cfg.base_radius + self.cfg.base_clearance
-            d, _ = self.tree.query(base[:2], k=1, distance_upper_bound=rad)
+            rad = cfg.base_radius + cfg.base_clearance
+            d, i = self.tree.query(base[:2], k=1, distance_upper_bound=rad)
             if np.isfinite(d):
-                c += self.cfg.lambda_footprint * (rad - d) ** 2
-        return c
+                h = rad - d
+                u = (base[:2] - self.P2[i]) / max(d, 1e-9)
+                jrow = np.zeros(3)
+                jrow[:2] = -u
+                cost += cfg.lambda_footprint * h * h
+                Hbb = Hbb + cfg.lambda_footprint * np.outer(jrow, jrow)
+                gb = gb + cfg.lambda_footprint * jrow * h
+        if cfg.lambda_reach > 0.0:
+            h, J = self.reach.residual(base)
+            act = h > 0.0
+            if act.any():
+                h, J = h[act], J[act]
+                cost += cfg.lambda_reach * float(h @ h)
+                gb = gb + cfg.lambda_reach * (J.T @ h)
+                Hbb = Hbb + cfg.lambda_reach * (J.T @ J)
+        return cost, gb, Hbb
+
+    def base_cost(self, base):
+        return self.base_terms(base)[0]
 
     def reproject_arms(self, z, iters: int = 2):
         """The arms re-solved (a few batched IK iterations) for the base of z, kept fixed."""
@@ -125,25 +210,15 @@ class _BaseProblem:
         Jbase[:, 0:3, 2] = w[0] * np.cross(_EZ, pc - A[:3, 3])
         for k in range(3):
             Jbase[:, 3 + 3 * k:6 + 3 * k, 2] = w[1 + k] * np.cross(_EZ, Ru[:, :, k])
-        lg, le = cfg.lambda_goal, cfg.lambda_effort
-        cost = lg * float(np.sum(r * r)) + le * float(base @ base)
+        lg = cfg.lambda_goal
+        cb, gb0, Hbb0 = self.base_terms(base)
+        cost = lg * float(np.sum(r * r)) + cb
         # arrow-structured normal equations: base block, base-arm coupling, per-sample blocks
-        Hbb = lg * np.einsum("kri,krj->ij", Jbase, Jbase) + le * np.eye(3)
-        gb = lg * np.einsum("kri,kr->i", Jbase, r) + le * base
+        Hbb = lg * np.einsum("kri,krj->ij", Jbase, Jbase) + Hbb0
+        gb = lg * np.einsum("kri,kr->i", Jbase, r) + gb0
         Hqq = lg * np.einsum("kri,krj->kij", Jq, Jq)
         Hbq = lg * np.einsum("kri,krj->kij", Jbase, Jq)  # (N, 3, n)
         gq = lg * np.einsum("kri,kr->ki", Jq, r)
-        if self.tree is not None:
-            rad = cfg.base_radius + cfg.base_clearance
-            d, i = self.tree.query(base[:2], k=1, distance_upper_bound=rad)
-            if np.isfinite(d):
-                h = rad - d
-                u = (base[:2] - self.P2[i]) / max(d, 1e-9)
-                jrow = np.zeros(3)
-                jrow[:2] = -u
-                cost += cfg.lambda_footprint * h * h
-                Hbb = Hbb + cfg.lambda_footprint * np.outer(jrow, jrow)
-                gb = gb + cfg.lambda_footprint * jrow * h
         return cost, (Hbb, Hbq, Hqq), (gb, gq)
 
     @staticmethod
@@ -205,10 +280,11 @@ class _BaseProblem:
                 pred = self.predicted_decrease(H, g, step)
                 rho = (cost - cn) / pred if pred > 0 else 1.0
                 rel = (cost - cn) / max(cost, 1e-300)
+                dec = cost - cn
                 z, cost, H, g = zn, cn, Hn, gn
                 mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3), 1e-10)
                 nu = 2.0
-                if rel < self.cfg.tol or np.max(np.abs(step)) < 1e-9:
+                if rel < self.cfg.tol or dec < self.cfg.abs_tol or np.max(np.abs(step)) < 1e-9:
                     # a small decrease is not enough (it is also what crawling along the valley
                     # looks like): stop only when the undamped Gauss–Newton model agrees
                     Q = z[3:].reshape(self.N, self.n)
@@ -217,7 +293,7 @@ class _BaseProblem:
                         pred0 = self.predicted_decrease(H, g, self.step(H, g, 1e-9, frozen))
                     except np.linalg.LinAlgError:
                         pred0 = 0.0
-                    if pred0 < self.cfg.tol * cost:
+                    if pred0 < max(self.cfg.tol * cost, self.cfg.abs_tol):
                         converged = True
                         break
             else:

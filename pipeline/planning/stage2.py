@@ -24,11 +24,14 @@ banded Cholesky solve (LAPACK pbsv via ``scipy.linalg.solveh_banded``), O(T n³)
 joint positions by projection of every step onto the box; velocity bounds by a quadratic
 penalty on the excess over (1 − margin)·limit, raised ×10 until met, followed by an exact
 feasibility projection (a forward rate limiter, which always yields a sequence inside both the
-box and the velocity bounds). Warm start: damped least-squares IK on every ``warm_stride``-th
-node, each seeded from the previous one, linearly interpolated in joint space.
+box and the velocity bounds). Warm start (:func:`warm_start`): damped least-squares IK on every
+``warm_stride``-th node and on Stage I's sample nodes, each seeded from the previous one (and
+from Stage I's arm configuration there), continuous joints unwrapped, segments split where the
+answers cannot be joined by the real motion (a branch change), interpolated in time.
 """
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass
@@ -288,39 +291,101 @@ def ik_point(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, q_seed: 
     return q
 
 
-def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None) -> np.ndarray:
-    """Sequential IK on every ``warm_stride``-th node (seeded from the previous), interpolated.
+def unwrap_toward(q: np.ndarray, ref: np.ndarray, lower, upper) -> np.ndarray:
+    """q with each continuous joint (limit range ≥ 2π) shifted by the multiple of 2π that brings
+    it closest to ``ref`` while staying inside the limits (the same arm pose, no detour)."""
+    two_pi = 2.0 * np.pi
+    cont = (np.asarray(upper) - np.asarray(lower)) >= two_pi - 1e-9
+    qn = q + two_pi * np.round((ref - q) / two_pi)
+    ok = cont & (qn >= lower) & (qn <= upper)
+    return np.where(ok, qn, q)
 
-    ``ik_fallback(T, q_seed) -> q`` (e.g. the robot's IK with random restarts) is tried where
-    the local IK stays farther than 1 mm / 0.01 rad from the target.
+
+_ON_TARGET = (1e-3, 1e-2)  # [m], [rad] an IK answer this close is on target
+
+
+def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
+               seeds: dict | None = None) -> np.ndarray:
+    """Continuity-aware sequential IK on key nodes (every ``warm_stride``-th), interpolated in time.
+
+    Each key is solved by a local IK from the previous key's answer, continuous joints
+    unwrapped towards it. Where that stays off target (1 mm / 0.01 rad), ``seeds`` ({node: q},
+    Stage I's arm configurations at its sample nodes, which are made keys) and then
+    ``ik_fallback(T, q_seed) -> q`` (the robot's IK with random restarts) are tried, and among
+    the answers on target the one with the smallest jump from the previous key (in units of
+    the velocity limit) is kept. A key segment is split in two, recursively, where its ends
+    cannot be joined by the real motion: the jump needs more than the velocity limit over the
+    segment's time, or the interpolation at the middle node misses its target by 5 cm / 0.5 rad
+    more than the ends do (an IK that changed branch, e.g. a wrist flip, gives both).
     """
-    stride = prob.cfg.warm_stride
-    N = prob.N
+    kin, goal, lo, hi = prob.kin, prob.goal, prob.lower, prob.upper
+    stride, N = prob.cfg.warm_stride, prob.N
+    seeds = {} if seeds is None else {int(k): np.asarray(v, dtype=np.float64) for k, v in seeds.items()
+                                      if 1 <= int(k) < N}
+    t_node = np.concatenate([[0.0], np.cumsum(prob.dt)])
+
+    def errors(q, i):
+        et, er = per_pose_errors(kin.fk(q[None]), prob.T_target[i][None])
+        return float(et[0]), float(er[0])
+
+    def solve(i, q_prev):
+        q = ik_point(kin, goal, prob.T_target[i], q_prev, lo, hi, iters=20, tol=1e-3, good=goal.m * 4e-8)
+        q = unwrap_toward(q, q_prev, lo, hi)
+        e = errors(q, i)
+        if e[0] <= _ON_TARGET[0] and e[1] <= _ON_TARGET[1]:
+            return q, e
+        # off target: Stage I's configuration there (a local IK from it), then the restarts
+        alts = []
+        if i in seeds:
+            alts.append(ik_point(kin, goal, prob.T_target[i], seeds[i], lo, hi, iters=20, tol=1e-3,
+                                 good=goal.m * 4e-8))
+        if ik_fallback is not None:
+            alts.append(np.asarray(ik_fallback(prob.T_target[i], q_prev), dtype=np.float64))
+        best = ((1, e[0] + 0.1 * e[1]), q, e)
+        for q_alt in alts:
+            q_alt = unwrap_toward(q_alt, q_prev, lo, hi)
+            e_alt = errors(q_alt, i)
+            on = e_alt[0] <= _ON_TARGET[0] and e_alt[1] <= _ON_TARGET[1]
+            key = (0, float(np.max(np.abs(q_alt - q_prev) / prob.vlim))) if on else (1, e_alt[0] + 0.1 * e_alt[1])
+            if key < best[0]:
+                best = (key, q_alt, e_alt)
+        return best[1], best[2]
+
+    sol, err = {}, {}
+
+    def segment(a, b):
+        q_b, e_b = solve(b, sol[a])
+        if b - a > 1:
+            span = t_node[b] - t_node[a]
+            split = np.max(np.abs(q_b - sol[a]) / (prob.vlim * span)) > 1.0
+            m = (a + b) // 2
+            if not split:
+                q_m = sol[a] + (t_node[m] - t_node[a]) / span * (q_b - sol[a])
+                et, er = errors(q_m, m)
+                split = (et > 0.05 + max(err[a][0], e_b[0])) or (er > 0.5 + max(err[a][1], e_b[1]))
+            if split:
+                segment(a, m)
+                segment(m, b)
+                return
+        sol[b], err[b] = q_b, e_b
+
     # node 1 (the first reference pose) first, from q_start; the standoff (node 0) is then
     # seeded from node 1's answer so both lie on the same IK branch, a short move apart
-    keys = sorted(set([0, 1] + list(range(1, N, stride)) + [N - 1]))
-    order = [1, 0] + [k for k in keys if k > 1]
-    sol = {}
-    q = q_start
-    for i in order:
-        seed = sol[1] if i == 0 else q
-        q_i = ik_point(prob.kin, prob.goal, prob.T_target[i], seed, prob.lower, prob.upper, iters=20,
-                       tol=1e-3, good=prob.goal.m * 4e-8)
-        if ik_fallback is not None:
-            et, er = per_pose_errors(prob.kin.fk(q_i[None]), prob.T_target[i][None])
-            if et[0] > 1e-3 or er[0] > 1e-2:
-                q_alt = np.asarray(ik_fallback(prob.T_target[i], seed), dtype=np.float64)
-                et2, er2 = per_pose_errors(prob.kin.fk(q_alt[None]), prob.T_target[i][None])
-                if et2[0] + 0.1 * er2[0] < et[0] + 0.1 * er[0]:
-                    q_i = q_alt
-        sol[i] = q_i
-        if i != 0:
-            q = q_i
-    Qk = np.array([sol[k] for k in keys])
-    Q = np.empty((N, prob.n))
-    for j in range(prob.n):
-        Q[:, j] = np.interp(np.arange(N), keys, Qk[:, j])
-    return Q
+    sol[1], err[1] = solve(1, np.asarray(q_start, dtype=np.float64))
+    keys = set(range(1, N, stride)) | {N - 1}
+    for k in seeds:  # a seeded node replaces the nearest inner grid key (no extra keys)
+        near = min(keys, key=lambda j: abs(j - k))
+        if near not in (1, N - 1) and abs(near - k) <= stride // 2:
+            keys.discard(near)
+        keys.add(k)
+    keys = sorted(keys)
+    for a, b in itertools.pairwise(keys):
+        segment(a, b)
+    sol[0], err[0] = solve(0, sol[1])
+    nodes = sorted(sol)
+    Qk = np.array([sol[k] for k in nodes])
+    tk = t_node[nodes]
+    return np.stack([np.interp(t_node, tk, Qk[:, j]) for j in range(prob.n)], axis=1)
 
 
 # ---------------------------------------------------------------------- solver
@@ -368,7 +433,7 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
                  q_start: np.ndarray, lower, upper, vlim, cfg: Stage2Config | None = None,
                  spheres: RobotSpheres | None = None, field: PointCloudField | None = None,
                  Q_init: np.ndarray | None = None, ref_indices: np.ndarray | None = None,
-                 raise_on_failure: bool = True, ik_fallback=None) -> Stage2Result:
+                 raise_on_failure: bool = True, ik_fallback=None, seeds: dict | None = None) -> Stage2Result:
     """Solve Stage II for targets T_target (T+1, 4, 4) (standoff first) in the planning frame.
 
     Raises :class:`NoSolutionFound` (status UNREACHABLE / COLLISION) with the REF indices of
@@ -387,7 +452,7 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
     prob = TrajectoryProblem(kin=kin, goal=goal, T_target=T_target, dt=dt, lower=np.asarray(lower),
                              upper=np.asarray(upper), vlim=np.asarray(vlim), cfg=cfg,
                              spheres=spheres, field=field)
-    Q = (warm_start(prob, np.asarray(q_start, dtype=np.float64), ik_fallback) if Q_init is None
+    Q = (warm_start(prob, np.asarray(q_start, dtype=np.float64), ik_fallback, seeds) if Q_init is None
          else np.asarray(Q_init))
     t_warm = time.perf_counter() - t0
     Q, iters, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)

@@ -13,7 +13,10 @@ with the true poses (T_bw^demo · T_wb^live · T_bc^live), fixed base; ``synth-T
 benchmark's noise and outliers added, planned with Stage I. Errors are against the CLEAN
 reference at every REF row (rows a method dropped or skipped get the joint-space interpolation
 of their neighbours). Row keys: case, waypoints, method, status, stage1_s, stage2_s, toppra_s,
-e_trans_m, e_rot_rad, max_vel_ratio, min_clearance_m, reached_frac.
+e_trans_m, e_rot_rad, max_vel_ratio, min_clearance_m, reached_frac. ``status`` is ``success``
+only when every run gave a plan with every waypoint executed and reached and no collision
+(else the first run's failure: unreachable, collision, max_iterations, ...); a run without a
+plan has no errors (null), it is not scored.
 """
 from __future__ import annotations
 
@@ -145,6 +148,20 @@ def evaluate(n, T_clean, res, robot, kept, base_T):
     return m, float(np.mean((et <= WITHIN_M) & (er <= WITHIN_RAD)))
 
 
+def row_status(p, n: int) -> str:
+    """What a plan that came back is: ``success`` only when every reference waypoint is executed
+    and reached and nothing collides (a plan of ``ik`` or ``paper`` can come back colliding or
+    with skipped waypoints; theirs is not a plan ``hrt1 plan`` would write)."""
+    s2 = p.stage2
+    if s2.status.value not in ("success", "max_iterations"):
+        return s2.status.value  # unreachable / collision
+    if s2.min_clearance < 0.0 or s2.min_self_distance < 0.0:
+        return "collision"
+    if p.method == "ik" and len(p.kept_indices) < n:  # ik executes the raw reference: skipped rows
+        return "unreachable"
+    return s2.status.value
+
+
 def bench_run(args) -> dict:
     """``hrt1 bench plan``: the rows (printed one per line) and a summary row for the bench verb."""
     rows = collect(args)
@@ -172,7 +189,6 @@ def collect(args) -> list:
     from pipeline.errors import NoSolutionFound
     from pipeline.geometry import planar_T
     from pipeline.planning import PlanRequest, plan, planning_robot
-    from pipeline.planning.refine import refine_reference
 
     logging.getLogger("toppra").setLevel(logging.WARNING)
     logging.getLogger("pipeline.planning").setLevel(logging.WARNING)
@@ -195,31 +211,24 @@ def collect(args) -> list:
                 continue
             runs = []
             for _ in range(args.repeat):
-                status = "success"
                 try:
                     p = plan(req, method=method, fixed_base=fixed, robot=robot)
-                    s2, kept, secs = p.stage2, p.kept_indices, p.seconds
-                    base_T = planar_T(*p.base)
                 except NoSolutionFound as exc:
-                    status = exc.status or "failed"
+                    # no plan: a status and the time spent, never errors (nothing to score)
                     s2 = exc.details.get("result")
-                    secs = {}
-                    if s2 is None:
-                        runs.append({"status": status})
-                        continue
-                    kept = refine_reference(T_in, grasp, release).kept_indices
-                    secs = {"stage2": s2.stats.seconds}
-                    base_T = np.eye(4)
-                    if len(s2.q) - 1 != len(kept):
-                        runs.append({"status": status})
-                        continue
-                m, within = evaluate(n, T_clean, s2, robot, kept, base_T)
-                runs.append({"status": status, "stage1_s": secs.get("stage1"), "stage2_s": secs.get("stage2"),
-                             "toppra_s": secs.get("toppra"), "e_trans_m": m.e_trans, "e_rot_rad": m.e_rot,
-                             "max_vel_ratio": s2.max_vel_ratio,
-                             "min_clearance_m": None if not np.isfinite(s2.min_clearance) else s2.min_clearance,
+                    runs.append({"status": exc.status or "failed",
+                                 "stage2_s": None if s2 is None else s2.stats.seconds})
+                    continue
+                m, within = evaluate(n, T_clean, p.stage2, robot, p.kept_indices, planar_T(*p.base))
+                runs.append({"status": row_status(p, n), "stage1_s": p.seconds.get("stage1"),
+                             "stage2_s": p.seconds.get("stage2"), "toppra_s": p.seconds.get("toppra"),
+                             "e_trans_m": m.e_trans, "e_rot_rad": m.e_rot,
+                             "max_vel_ratio": p.stage2.max_vel_ratio,
+                             "min_clearance_m": None if not np.isfinite(p.stage2.min_clearance)
+                             else p.stage2.min_clearance,
                              "reached_frac": within})
-            row = {"case": case, "waypoints": n, "method": method, "status": runs[-1]["status"]}
+            bad = [r["status"] for r in runs if r["status"] != "success"]
+            row = {"case": case, "waypoints": n, "method": method, "status": bad[0] if bad else "success"}
             for k in ("stage1_s", "stage2_s", "toppra_s", "e_trans_m", "e_rot_rad", "max_vel_ratio",
                       "min_clearance_m", "reached_frac"):
                 vals = [r[k] for r in runs if r.get(k) is not None]
