@@ -180,12 +180,9 @@ class ClassicalSegmenter:
     def detect(self, rgb: np.ndarray, prompt: Prompt, depth_m: np.ndarray | None = None,
                K: np.ndarray | None = None) -> tuple[float, float, float, float]:
         H, W = rgb.shape[:2]
-        why = prompt.outside((H, W))
-        if why:
-            raise InputError(f"prompt outside the image: {why}")
-        if prompt.box is not None:
-            x0, y0, x1, y1 = prompt.box
-            return max(x0, 0.0), max(y0, 0.0), min(x1, float(W)), min(y1, float(H))
+        box = prompt.box_in_image((H, W))
+        if box is not None:
+            return box
         if prompt.point is not None:
             return self._box_from_click(prompt.point, depth_m, K, (H, W))
         raise InputError("the classical object backend needs a box or a click prompt, not a text "

@@ -70,6 +70,21 @@ class Prompt:
                 return f"point {list(self.point)} lies outside the {W}x{H} image"
         return None
 
+    def box_in_image(self, shape: tuple[int, int]) -> tuple[float, float, float, float] | None:
+        """The box prompt clipped to an (H, W) image (None for other prompts).
+
+        Raises InputError when the prompt lies outside the image: every backend's ``detect``
+        starts with this check.
+        """
+        why = self.outside(shape)
+        if why:
+            raise InputError(f"prompt outside the image: {why}")
+        if self.box is None:
+            return None
+        H, W = shape
+        x0, y0, x1, y1 = self.box
+        return max(x0, 0.0), max(y0, 0.0), min(x1, float(W)), min(y1, float(H))
+
     def to_json(self) -> dict:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
 
