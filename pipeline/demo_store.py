@@ -148,10 +148,7 @@ def check_intrinsics(K, source: str | Path = "K") -> np.ndarray:
 
 def read_rgb(path: Path) -> np.ndarray:
     """H x W x 3 uint8 RGB, decoded by content (PNG or JPEG whatever the suffix)."""
-    data = _read_bytes(path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DemoFormatError(path, "unreadable colour image (not a valid PNG/JPEG)")
+    img = _decode_image(path, "unreadable colour image (not a valid PNG/JPEG)")
     if img.dtype != np.uint8:
         raise DemoFormatError(path, f"colour image must be 8-bit, got {img.dtype}")
     if img.ndim == 2:
@@ -163,10 +160,7 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_depth_mm(path: Path) -> np.ndarray:
     """H x W uint16 millimetres; rejects 8-bit, colour, float and metre-scaled images."""
-    data = _read_bytes(path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DemoFormatError(path, "unreadable depth image (expected a 16-bit PNG)")
+    img = _decode_image(path, "unreadable depth image (expected a 16-bit PNG)")
     check_depth_mm(img, path)
     return img
 
@@ -209,13 +203,18 @@ def read_pose(path: Path) -> np.ndarray:
 
 
 def read_mask(path: Path) -> np.ndarray:
-    data = _read_bytes(path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DemoFormatError(path, "unreadable mask image")
+    img = _decode_image(path, "unreadable mask image")
     if img.ndim == 3:
         img = img.max(axis=2)
     return img > 0
+
+
+def _decode_image(path: Path, problem: str) -> np.ndarray:
+    """Decode an image file by its content (any bit depth and channel count, as stored)."""
+    img = cv2.imdecode(np.frombuffer(_read_bytes(path), np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DemoFormatError(path, problem)
+    return img
 
 
 def _read_bytes(path: Path) -> bytes:

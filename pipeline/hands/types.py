@@ -1,13 +1,7 @@
 """The hand contract (DESIGN.md §5): what every hand backend returns for one frame.
 
-Keypoint order is MediaPipe's = OpenPose's = MANO/HaMeR's 21-joint order::
-
-    0 wrist
-    1 thumb CMC   2 thumb MCP   3 thumb IP    4 thumb TIP
-    5 index MCP   6 index PIP   7 index DIP   8 index TIP
-    9 middle MCP 10 middle PIP 11 middle DIP 12 middle TIP
-   13 ring MCP   14 ring PIP   15 ring DIP   16 ring TIP
-   17 pinky MCP  18 pinky PIP  19 pinky DIP  20 pinky TIP
+Keypoints are in MediaPipe's 21-joint order (= OpenPose's = MANO/HaMeR's), defined once in
+:mod:`pipeline.hand_keypoints`.
 
 Coordinates: ``keypoints_3d`` / ``vertices`` in the camera optical frame {c} (x right, y down,
 z forward) in metres; ``keypoints_2d`` in pixels (u right, v down, pixel centres integer).

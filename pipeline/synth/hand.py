@@ -1,13 +1,7 @@
 """A human hand as 21 keypoints and skinned capsules, posed for a two-finger pinch.
 
-Keypoint order is MediaPipe's (also MANO / HaMeR's 21-joint order)::
-
-    0 wrist
-    1 thumb CMC   2 thumb MCP   3 thumb IP    4 thumb TIP
-    5 index MCP   6 index PIP   7 index DIP   8 index TIP
-    9 middle MCP 10 middle PIP 11 middle DIP 12 middle TIP
-   13 ring MCP   14 ring PIP   15 ring DIP   16 ring TIP
-   17 pinky MCP  18 pinky PIP  19 pinky DIP  20 pinky TIP
+Keypoints are in MediaPipe's 21-joint order (= OpenPose's = MANO/HaMeR's), defined once in
+:mod:`pipeline.hand_keypoints`.
 
 The hand frame {h} (right hand): origin at the wrist, x towards the middle MCP, y towards the
 thumb side, z = x × y out of the back of the hand. A left hand is the mirror image (y -> -y).
