@@ -64,6 +64,7 @@ class UnderstandConfig:
     resegment: bool = False  # segment objects that already have masks (the old ones are moved aside)
     oracle_noise_px: float = 3.0
     oracle_depth_bias: tuple[float, float] = (0.10, 0.25)
+    oracle_min_visible: int = 6  # oracle: a hand is reported when at least this many keypoints are visible
     align: AlignConfig = dataclasses.field(default_factory=AlignConfig)
     temporal: TemporalConfig = dataclasses.field(default_factory=TemporalConfig)
 
@@ -167,7 +168,8 @@ def make_hand_source(demo: Demo, config: UnderstandConfig, truth=None):
             raise InputError(f"{demo.root}: the oracle hand backend needs the synthetic scene's truth "
                              "(<scene>/truth next to the demo)")
         orc = OracleHands(truth, OracleConfig(noise_px=config.oracle_noise_px,
-                                              depth_bias=tuple(config.oracle_depth_bias)))
+                                              depth_bias=tuple(config.oracle_depth_bias),
+                                              min_visible=config.oracle_min_visible))
         return lambda i, rgb, K: orc.estimate_frame(i, K)
     raise InputError(f"unknown hands backend {config.hands!r}")
 

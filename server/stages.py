@@ -280,27 +280,12 @@ def live_reference(T_ce_demo: np.ndarray, ok: np.ndarray, T_bc_live: np.ndarray,
 def live_points_b(live_root: Path, stride: int = 6, voxel: float = 0.02, exclude: tuple[str, ...] = ()) -> np.ndarray:
     """Live frame 0 as a point cloud in base_link [m], voxel-subsampled (the planner's obstacles)."""
     from pipeline.demo_store import open_demo
+    from pipeline.scene_cloud import scene_points_b
 
     live = open_demo(live_root, check="structure")
-    d = live.depth_m(0)
-    keep = d > 0
-    for obj in exclude:
-        m = live.mask(obj, 0)
-        if m is not None:
-            keep &= ~m
-    K = live.K
-    v, u = np.mgrid[0:d.shape[0]:stride, 0:d.shape[1]:stride]
-    z = d[v, u]
-    sel = keep[v, u] & (z > 0.2) & (z < 3.0)
-    u, v, z = u[sel], v[sel], z[sel]
-    p_c = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    T = live.T_bc(0)
-    p_b = p_c @ T[:3, :3].T + T[:3, 3]
-    p_b = p_b[p_b[:, 2] > 0.05]  # the floor is no obstacle
-    if len(p_b) == 0:
-        return p_b
-    _, first = np.unique(np.floor(p_b / voxel).astype(np.int64), axis=0, return_index=True)
-    return p_b[np.sort(first)]
+    masks = [m for m in (live.mask(obj, 0) for obj in exclude) if m is not None]
+    ex = np.any(masks, axis=0) if masks else None
+    return scene_points_b(live.depth_m(0), live.K, live.T_bc(0), ex, stride=stride, voxel=voxel)
 
 
 def _write_plan(path: Path, plan) -> dict:

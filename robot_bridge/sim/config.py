@@ -22,6 +22,9 @@ class SimConfig:
     velocity_tol: float = 0.02  # [-] fraction over a joint velocity limit still accepted
     odom_noise: float = 0.01  # [-] std of the multiplicative noise on measured v and w
     odom_seed: int = 0
+    odom_bias: tuple[float, float] = (0.0, 0.0)  # [-] systematic scale error of the measured (v, w): a wheel
+    #                                               radius / track width off by this fraction (drift that
+    #                                               grows with the distance, as real odometry's does)
     max_linear: float = 1.0  # [m/s] Fetch base
     max_angular: float = 1.5  # [rad/s]
     max_linear_acc: float = 1.0  # [m/s^2]

@@ -335,11 +335,12 @@ class SimFetch:
             return
         T_wb_before = self.T_wb()
         self.base = _unicycle(self.base, self.v, self.w, dt)
+        bv, bw = c.odom_bias
         if c.odom_noise > 0:
             n = self._rng.normal(0.0, c.odom_noise, 2)
-            self.odom = _unicycle(self.odom, self.v * (1 + n[0]), self.w * (1 + n[1]), dt)
+            self.odom = _unicycle(self.odom, self.v * (1 + bv + n[0]), self.w * (1 + bw + n[1]), dt)
         else:
-            self.odom = _unicycle(self.odom, self.v, self.w, dt)
+            self.odom = _unicycle(self.odom, self.v * (1 + bv), self.w * (1 + bw), dt)
         if self.attached is not None and self.world is not None:  # carried along with the base
             o = self.world.objects[self.attached]
             o.T_wo = self.T_wb() @ invert(T_wb_before) @ o.T_wo

@@ -1,0 +1,81 @@
+"""One look at the live scene: segment the live frames, align every object, the planner's cloud.
+
+As the console does it: the operator draws a box around each object on the first live frame
+(here: the box around the object's true visible mask, as an operator would draw it), the
+embedded segmenter (classical: GrabCut seeded by depth + optical flow) makes the masks, the
+embedded alignment (features + depth + RANSAC + ICP, M demo x N live frames) gives each
+object's ΔT with its score and flag, and live frame 0 minus the manipulated object is the
+planner's obstacle cloud.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..align import AlignConfig, AlignmentError, FeatureEstimator, RelativePose
+from ..align.io import load_object_frames, select_demo_frames, select_live_frames
+from ..demo_store import open_demo
+from ..objects.types import Prompt, mask_box
+from ..scene_cloud import scene_points_b
+from ..understand import UnderstandConfig, understand
+
+
+@dataclasses.dataclass
+class Look:
+    folder: Path
+    T_bc: np.ndarray  # (4, 4) live reference camera in the base frame at the time of the look
+    poses: dict[str, RelativePose]
+    errors: dict[str, str]  # object -> why its alignment failed
+    points_b: np.ndarray  # (P, 3) obstacles in base_link
+    seconds: dict[str, float]
+
+    @property
+    def flagged(self) -> list[str]:
+        return [n for n, p in self.poses.items() if p.flagged]
+
+
+class DemoFrames:
+    """The demo side of the alignment, loaded once per demo: M frames and masks per object."""
+
+    def __init__(self, demo_root: Path, names: list[str], M: int):
+        self.demo = open_demo(demo_root, check="structure")
+        idx = select_demo_frames(self.demo, M)
+        self.frames = {n: load_object_frames(self.demo, n, idx, "demo") for n in names}
+
+
+def segment(folder: Path, boxes: dict[str, np.ndarray]) -> float:
+    """Masks of the live frames from one box prompt per object (classical backend); seconds."""
+    t0 = time.perf_counter()
+    prompts = {}
+    for name, m in boxes.items():
+        b = mask_box(m)
+        if b is not None:
+            prompts[name] = Prompt(box=b)
+    understand(open_demo(folder, check="structure"), UnderstandConfig(hands="none", objects="classical"), prompts)
+    return time.perf_counter() - t0
+
+
+def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str, np.ndarray],
+         config: AlignConfig) -> Look:
+    """Segment, align each object (demo -> these live frames) and build the obstacle cloud."""
+    seconds = {"segment": segment(folder, true_masks0)}
+    live = open_demo(folder, check="structure")
+    lidx = select_live_frames(live, config.live_frames)
+    est = FeatureEstimator(config)
+    poses, errors = {}, {}
+    t0 = time.perf_counter()
+    T_bc = live.T_bc(0)
+    for n in names:
+        try:
+            lv = load_object_frames(live, n, lidx, "live")
+            d = demo.frames[n]
+            poses[n] = est.estimate(d.frames, d.masks, lv.frames, lv.masks, d.K)
+        except AlignmentError as exc:
+            errors[n] = exc.message if hasattr(exc, "message") else str(exc)
+    seconds["align"] = time.perf_counter() - t0
+    m = live.mask(names[0], 0)
+    points = scene_points_b(live.depth_m(0), live.K, T_bc, m)
+    return Look(Path(folder), T_bc, poses, errors, points, seconds)
