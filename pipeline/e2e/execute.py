@@ -120,15 +120,20 @@ class ExecResult:
     seconds: float
 
 
-def _piece(q: np.ndarray, vlim: np.ndarray, timing):
+def _piece(q: np.ndarray, vlim: np.ndarray, timing, s=None):
     from ..planning import time_parameterize
 
-    return time_parameterize(q, vlim, timing)
+    return time_parameterize(q, vlim, timing, s_waypoints=s)
 
 
 def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, vlim: np.ndarray, *,
-                 dwell: float, open_gap: float = 0.1, timing=None, plan_prefix: str = "e2e") -> ExecResult:
-    """Run the waypoints (T+1, 7) on the robot (module docstring); ``closed`` (T+1,) per waypoint."""
+                 dwell: float, open_gap: float = 0.1, timing=None, plan_prefix: str = "e2e",
+                 s_waypoints: np.ndarray | None = None) -> ExecResult:
+    """Run the waypoints (T+1, 7) on the robot (module docstring); ``closed`` (T+1,) per waypoint.
+
+    ``s_waypoints`` (T+1,): the path parameter of the waypoints, as the planner times them (its
+    cumulative optimisation time: held poses of the demo are then not squeezed into a spline
+    kink); default the joint-space distance."""
     from robot_bridge.plan import TrajectoryPlan
 
     sim = clock.sim
@@ -144,12 +149,14 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
     # at rest at the switching waypoint, the gripper moves, then the next piece starts
     switch = {i for i in range(1, len(Q)) if closed[i] != closed[i - 1]}
     cuts = sorted({0, len(Q) - 1} | switch)
-    pieces = [(np.vstack([sim.q[cols], Q[0]]), 0)] + [(Q[a:b + 1], b) for a, b in zip(cuts[:-1], cuts[1:])]
+    S = None if s_waypoints is None else np.asarray(s_waypoints, float)
+    pieces = [(np.vstack([sim.q[cols], Q[0]]), 0, None)] + [
+        (Q[a:b + 1], b, None if S is None else S[a:b + 1]) for a, b in zip(cuts[:-1], cuts[1:])]
     wp_times = np.full(len(Q), np.nan)
-    for seq, (q_piece, end) in enumerate(pieces, 1):
+    for seq, (q_piece, end, s_piece) in enumerate(pieces, 1):
         t0 = clock.t
         if np.linalg.norm(np.diff(q_piece, axis=0), axis=1).sum() > 1e-6:
-            timed = _piece(q_piece, vlim, timing)
+            timed = _piece(q_piece, vlim, timing, s_piece)
             plan = TrajectoryPlan.from_timed(f"{plan_prefix}-{seq}", timed, arm)
             sim.on_trajectory(plan, clock.t)
             refused = [e for e in sim.drain_events() if e.state in ("refused", "duplicate")]

@@ -162,7 +162,8 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             raise TrialStop("failed", stage, why)
         stage = "execute"
         clock.log = Log()
-        ex = execute_plan(clock, p2.q_waypoints, p2.gripper_closed, robot.vlim, dwell=cfg.grasp_dwell)
+        s_w = np.concatenate([[0.0], np.cumsum(p2.stage2.dt)])
+        ex = execute_plan(clock, p2.q_waypoints, p2.gripper_closed, robot.vlim, dwell=cfg.grasp_dwell, s_waypoints=s_w)
         log = clock.log.arrays()
         row["executed_s"] = ex.seconds
         row["tracking"] = tracking(log, ex.waypoint_times, p2.stage2.T_target, T_w_frame)

@@ -87,6 +87,8 @@ BENCHMARKS: dict[str, tuple[str, str, str, str]] = {
                 "bench_console", "add_arguments", "run_bench_console"),
     "understand": ("video understanding: masks and hands on a synthetic demo", "bench_understand",
                    "add_arguments", "run_bench_understand"),
+    "e2e": ("the paper's task table end to end on the simulated Fetch: ours (closed / open loop) vs DITTO-style",
+            "bench_e2e", "add_arguments", "run_bench_e2e"),
 }
 
 
