@@ -77,12 +77,14 @@ def _request(T_be, points, q_start, torso, gi, ri, frames):
                              lower=robot.lower, upper=robot.upper, frames=frames), robot
 
 
-def _checks(res) -> tuple[bool, str]:
+def _checks(res, collision: bool = True) -> tuple[bool, str]:
+    """The console's checks before a plan is sent: limits (the robot refuses 2 % over), clearance
+    (DITTO runs without a collision check: ``collision`` False)."""
     d = res.to_json()["solver"]
     if max(d["timed_max_ratios"]) > 1.02:
         return False, f"timed trajectory over the joint limits ({max(d['timed_max_ratios']):.3f} x)"
     c = d["min_clearance_m"]
-    if c is not None and c < -1e-3:
+    if collision and c is not None and c < -1e-3:
         return False, f"the arm would collide with the scene (clearance {c * 1000:.1f} mm)"
     return True, ""
 
@@ -157,7 +159,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         row["plan"] = {"waypoints": int(len(p2.q_waypoints)), "kept": int(len(p2.kept_indices)),
                        "reference_rows": int(len(T_be2)), "status": p2.stage2.status.value,
                        "metrics": p2.metrics.to_dict()}
-        ok, why = _checks(p2)
+        ok, why = _checks(p2, collision=method != "ditto")
         if not ok:
             raise TrialStop("failed", stage, why)
         stage = "execute"
