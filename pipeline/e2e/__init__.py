@@ -1,0 +1,1 @@
+"""The end-to-end benchmark (issue #9): processed demos, simulated trials, scoring and baselines."""
