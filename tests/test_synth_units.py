@@ -142,9 +142,11 @@ def test_tasks_registry_and_sampled_instances():
         for seed in range(20):
             inst = spec.sample(np.random.default_rng(seed))
             o = inst.manipulated
-            assert 0.03 < o.grasp_width < 0.08  # fits the Fetch gripper (0.1 m) with room
+            # fits the Fetch gripper (0.1 m) with room (a ring is pinched across its ~2 cm tube)
+            assert (0.015 if o.kind == "ring" else 0.03) < o.grasp_width < 0.08
             assert o.T_o_pinch is not None and 0 < o.T_o_pinch[2, 3] < o.height
-            if inst.secondary is not None:  # footprints (rectangles) lie apart along the robot's y
+            if inst.secondary is not None and not inst.start_on_secondary:
+                # footprints (rectangles) lie apart along the robot's y
                 def y_interval(obj, T):
                     hx, hy = obj.half_xy
                     c = np.array([[sx * hx, sy * hy, 0, 1] for sx in (-1, 1) for sy in (-1, 1)]) @ T.T

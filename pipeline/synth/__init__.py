@@ -1,5 +1,5 @@
 """Synthetic scenes with ground truth (``hrt1 synth``): an analytic ray caster over primitives,
-procedural textures, a pinching human hand, a Kinect-like depth noise model and four tasks.
+procedural textures, a pinching human hand, a Kinect-like depth noise model and eight tasks.
 
 Entry points: :func:`generate` (write a scene), :func:`plan_scene` (the geometry only),
 :func:`goal_satisfied` (score a task's goal), :data:`TASKS`, and :func:`load_truth`.
@@ -12,6 +12,7 @@ from .generate import (
     SynthResult,
     generate,
     plan_scene,
+    sample_live_placement,
 )
 from .tasks import TASKS, Goal, get_task, goal_satisfied
 from .truth import Truth, load_truth
@@ -29,4 +30,5 @@ __all__ = [
     "goal_satisfied",
     "load_truth",
     "plan_scene",
+    "sample_live_placement",
 ]

@@ -6,7 +6,8 @@
                  in out/masks/<object>/ and meta.json (task, objects, fps, hand side, grasp and
                  release frames)
     out/live/    the same task with the objects placed elsewhere and the robot base moved: a few
-                 static frames without the hand (demo layout, with masks)
+                 static frames without the hand (demo layout, with masks); an object that starts
+                 on the other (a stacked start, ``TaskInstance.stacked_start``) is placed on it
     out/truth/   truth.json + demo.npz + live.npz (format below)
 
 Everything is a pure function of (task, seed, frames, live_frames): the same arguments give
@@ -26,7 +27,8 @@ Truth format (``truth/``)
     format_version, generator, task, task_description, seed, fps, image_size [W, H], K (3x3),
     hand_side, hand_scale, hand_tip_clearance [m] (thumb / index tip keypoints lie this far
     outside the grasped faces), num_frames {demo, live}, grasp_frame, release_frame,
-    phases [names], keyframes [first frame of each phase, then the last frame],
+    phases [names: motion.PHASES, or motion.WIPE_PHASES for a task that wipes],
+    keyframes [first frame of each phase, then the last frame],
     keypoint_names [21, MediaPipe order], hand_bones [[i, j]...],
     objects: [{name, role: manipulated|secondary, kind, material, dims, footprint, half_xy,
                height, grasp_width, support_z, T_o_pinch, parts: [{kind, size, T_op}]}]
@@ -35,10 +37,12 @@ Truth format (``truth/``)
     robot: {demo: {T_wb, T_bc, T_wc, torso, head_pan, head_tilt},
             live: {...same...}, gripper_pad_center_e, gripper_max_opening}
     delta_T: {object: 4x4}     ΔT with T_co^live = ΔT · T_co^demo[frame 0] (camera frames of each)
-    goal: {kind, params}        for goal_satisfied(goal, T_w_obj1, T_w_obj2)
+    goal: {kind, params}        for goal_satisfied(goal, T_w_obj1, T_w_obj2[, path_w_obj1=...])
+                                (a wipe goal's ``wipe_travel`` is the demo's measured travel)
     goal_results: {demo_initial, demo_final, ideal_transfer}   (goal_satisfied details; the ideal
                   transfer puts obj1's final pose at ΔT_ref · T_co1^demo[last] in the live camera,
-                  ref = the secondary object, or obj1 itself for a single-object task)
+                  ref = the secondary object, or obj1 itself for a single-object task; each
+                  with obj1's path: frame 0 only, all demo frames, the demo path transferred)
     reachability: {checked, reachable, max_pos_err, max_rot_err, torso, ...}
                   IK of T_be = T_bc · T_ce for every demo frame, robot at the demo base pose
     planning_attempts: scenes sampled until one was reachable
@@ -90,7 +94,15 @@ from .hand import BONES, KEYPOINT_NAMES, HandModel, gripper_pose_from_keypoints
 from .motion import MIN_FRAMES, PHASES, plan_motion
 from .primitives import Primitive, box, plane
 from .raycast import Buffers, RayCaster
-from .tasks import SceneObject, TaskInstance, get_task, goal_satisfied
+from .tasks import (
+    Goal,
+    SceneObject,
+    StackedStart,
+    TaskInstance,
+    get_task,
+    goal_satisfied,
+    support_travel,
+)
 from .textures import (
     Material,
     cloth_texture,
@@ -110,7 +122,7 @@ DEFAULT_FRAMES = 100  # 10 s at 10 fps
 DEFAULT_LIVE_FRAMES = 5
 
 # random streams (numpy SeedSequence entropy [seed, stream, ...])
-_S_TASK, _S_TEX, _S_NOISE_DEMO, _S_NOISE_LIVE, _S_WORLD = 1, 2, 3, 4, 5
+_S_TASK, _S_TEX, _S_NOISE_DEMO, _S_NOISE_LIVE, _S_WORLD, _S_EXTRA_LIVE = 1, 2, 3, 4, 5, 6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -281,9 +293,12 @@ def _materials(rng: np.random.Generator, inst: TaskInstance) -> dict[str, Materi
         elif obj.kind == "plate":
             m[obj.material] = Material(object_texture(rng, h=512, w=512, base_rgb=rng.uniform(0.8, 0.95, 3)),
                                        "metric", 0.3)
-        elif obj.kind == "bin":
+        elif obj.kind in ("bin", "toaster", "hook"):
             m[obj.material] = Material(object_texture(rng, h=768, w=768, base_rgb=rng.uniform(0.35, 0.7, 3),
                                                       density=2.0), "metric", 0.3)
+        elif obj.kind == "bread":  # crust-coloured (the marks keep it feature-rich)
+            m[obj.material] = Material(object_texture(rng, base_rgb=rng.uniform([0.78, 0.58, 0.34],
+                                                                                 [0.9, 0.72, 0.48])), "atlas")
         else:
             m[obj.material] = Material(object_texture(rng), "atlas")
     return m
@@ -324,6 +339,7 @@ class ScenePlan:
     max_opening: float
     reach: dict[str, Any]
     attempts: int
+    phases: tuple[str, ...] = PHASES  # the names ``phase`` indexes
 
     def demo_prims(self, i: int) -> list[Primitive]:
         out = []
@@ -336,15 +352,23 @@ class ScenePlan:
         return [o.name for o in self.objects]
 
 
+def _translate_z(T: np.ndarray, dz: float) -> np.ndarray:
+    out = T.copy()
+    out[2, 3] += dz
+    return out
+
+
 def _on_table(T_b: np.ndarray, T_wb: np.ndarray, table: Table) -> np.ndarray:
     T = T_wb @ T_b
     T[2, 3] = table.height
     return T
 
 
-def _sample_live(rng, T_wb_demo, table: Table, objects, T_wo0, placement: LivePlacement | None = None):
+def _sample_live(rng, T_wb_demo, table: Table, objects, T_wo0, placement: LivePlacement | None = None,
+                 stacked: StackedStart | None = None):
     """Robot base moved 0.1-0.4 m and turned 5-20 deg; objects placed elsewhere on the table
-    (by :func:`_place_live_objects`, or by :func:`_place_live_wide` with a ``placement``)."""
+    (by :func:`_place_live_objects`, or by :func:`_place_live_wide` with a ``placement``).
+    With a ``stacked`` start only obj2 is placed so; obj1 goes onto it (:func:`_stack_on`)."""
     for _ in range(200):
         d = rng.uniform(0.10, 0.40)
         ang = rng.uniform(-np.pi, np.pi)
@@ -355,10 +379,13 @@ def _sample_live(rng, T_wb_demo, table: Table, objects, T_wo0, placement: LivePl
             continue
         if abs(np.arctan2(T_wb[1, 0], T_wb[0, 0])) > np.deg2rad(25):
             continue
+        free = slice(1, None) if stacked is not None else slice(None)
         if placement is None:
-            placed = _place_live_objects(rng, T_wb, table, objects, T_wo0)
+            placed = _place_live_objects(rng, T_wb, table, objects[free], T_wo0[free])
         else:
-            placed = _place_live_wide(rng, T_wb, table, objects, T_wo0, placement)
+            placed = _place_live_wide(rng, T_wb, table, objects[free], T_wo0[free], placement)
+        if placed is not None and stacked is not None:
+            placed = [_stack_on(rng, placed[0], stacked)] + placed
         if placed is not None:
             return T_wb, placed
     raise InputError("could not place the live robot base and objects")  # pragma: no cover
@@ -385,6 +412,31 @@ def _place_live_objects(rng, T_wb, table: Table, objects, T_wo0):
         else:
             return None
     return placed
+
+
+def _stack_on(rng, T_w_o2: np.ndarray, st: StackedStart) -> np.ndarray:
+    """obj1 on obj2 at its stacked start pose, shifted on the support (in obj2's frame) and
+    turned about its own vertical by random amounts within the bounds of ``st``."""
+    r = st.max_shift * np.sqrt(rng.uniform())
+    a = rng.uniform(-np.pi, np.pi)
+    dyaw = rng.uniform(-st.max_yaw, st.max_yaw)
+    return T_w_o2 @ make_T(t=[r * np.cos(a), r * np.sin(a), 0.0]) @ st.T_o2_o1 @ make_T(rot_z(dyaw))
+
+
+def sample_live_placement(plan: ScenePlan, seed: int, placement: LivePlacement | None = None
+                          ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """An extra live placement of a planned scene: ``(T_wb_live (4, 4), [T_wo_live (4, 4) per
+    object, in plan.objects order])``, sampled as the scene's own live placement is (robot base
+    moved, objects placed from their demo start poses; a stacked start stays stacked), from its
+    own random stream: a pure function of (plan.seed, ``seed``). ``placement`` None: the default
+    placement (not the plan's ``config.live_placement``), else the wider one it describes."""
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"placement seed must be a non-negative integer, got {seed!r}")
+    rng = np.random.default_rng([plan.seed, _S_EXTRA_LIVE, int(seed)])
+    T_wo0 = [plan.T_wo_demo[0, k].copy() for k in range(len(plan.objects))]
+    T_wb, placed = _sample_live(rng, plan.robot["demo"]["T_wb"], plan.table, plan.objects, T_wo0, placement,
+                                plan.inst.stacked_start)
+    return T_wb, [np.asarray(T, dtype=np.float64) for T in placed]
 
 
 def _place_live_wide(rng, T_wb, table: Table, objects, T_wo0, pl: LivePlacement):
@@ -435,8 +487,11 @@ def plan_scene(task: str, seed: int, config: SynthConfig = SynthConfig()) -> Sce
         T_wb = planar_T(-0.85 + rng.uniform(-0.03, 0.03), rng.uniform(-0.05, 0.05), rng.uniform(-0.08, 0.08))
         torso = float(rng.uniform(0.30, 0.38))
         objs = [inst.manipulated] + ([inst.secondary] if inst.secondary is not None else [])
-        T_w_o1 = _on_table(inst.T_b_o1_demo, T_wb, table)
         T_w_o2 = _on_table(inst.T_b_o2_demo, T_wb, table) if inst.secondary is not None else None
+        if inst.stacked_start is not None:  # obj1 starts on obj2
+            T_w_o1 = T_w_o2 @ inst.stacked_start.T_o2_o1
+        else:
+            T_w_o1 = _on_table(inst.T_b_o1_demo, T_wb, table)
         ref = T_w_o2 if T_w_o2 is not None else T_w_o1
         T_w_o1_target = ref @ inst.T_o2_o1_goal
         ok_table = all(table.contains(T[:3, 3], o.footprint + 0.03)
@@ -444,11 +499,13 @@ def plan_scene(task: str, seed: int, config: SynthConfig = SynthConfig()) -> Sce
         if not ok_table:
             continue
         width = inst.manipulated.grasp_width
-        open_width = min(width + 0.035, max_open)
+        open_width = min(width + inst.manipulated.open_extra, max_open)
         hand = HandModel(config.hand_side, scale=float(rng.uniform(0.94, 1.06)))
-        motion = plan_motion(config.frames, rng, T_w_o_start=T_w_o1, T_w_o_target=T_w_o1_target,
+        T_w_o1_release = _translate_z(T_w_o1_target, inst.drop)
+        motion = plan_motion(config.frames, rng, T_w_o_start=T_w_o1, T_w_o_target=T_w_o1_release,
                              T_o_pinch=inst.manipulated.T_o_pinch, grasp_tilt=inst.grasp_tilt,
-                             lift=inst.lift, width=width, open_width=open_width, R_wb=T_wb[:3, :3])
+                             lift=inst.lift, width=width, open_width=open_width, R_wb=T_wb[:3, :3],
+                             wipe=None if inst.wipe is None else inst.wipe.in_world(T_w_o2), drop=inst.drop)
         # camera: look at the middle of the action, a little above the table
         pts = [T_w_o1[:3, 3], T_w_o1_target[:3, 3]] + ([T_w_o2[:3, 3]] if T_w_o2 is not None else [])
         look_w = np.mean(pts, axis=0) + np.array([0.0, 0.0, 0.05])
@@ -476,10 +533,14 @@ def plan_scene(task: str, seed: int, config: SynthConfig = SynthConfig()) -> Sce
         else:
             reach = {"checked": False}
         break
+    if "wipe_travel" in inst.goal.params:  # the scorer compares with what this demo wiped
+        travel = support_travel(inst.goal.params, motion.T_w_obj, T_w_o2)
+        inst.goal = Goal(inst.goal.kind, {**inst.goal.params, "wipe_travel": travel})
     # live scene
     rng_w = np.random.default_rng([seed, _S_WORLD])
     T_wo0 = [T_w_o1] + ([T_w_o2] if T_w_o2 is not None else [])
-    T_wb_live, T_wo_live = _sample_live(rng_w, T_wb, table, objs, T_wo0, config.live_placement)
+    T_wb_live, T_wo_live = _sample_live(rng_w, T_wb, table, objs, T_wo0, config.live_placement,
+                                        inst.stacked_start)
     look_w = np.mean([T[:3, 3] for T in T_wo_live], axis=0) + np.array([0.0, 0.0, 0.03])
     look_b = invert(T_wb_live)[:3, :3] @ look_w + invert(T_wb_live)[:3, 3]
     pan_l, tilt_l, T_bc_live = cam.point_head_at(robot, torso, look_b)
@@ -514,7 +575,7 @@ def plan_scene(task: str, seed: int, config: SynthConfig = SynthConfig()) -> Sce
                      per_frame[0], list(range(n_static)), prim_T, prim_s, prims_live, T_wo_demo,
                      np.stack(T_wo_live), kp_w, motion.T_w_pinch, T_we, grip_w, motion.phase,
                      motion.keyframes, motion.grasp_frame, motion.release_frame, pad, max_open, reach,
-                     attempts)
+                     attempts, motion.phases)
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -694,15 +755,17 @@ def _truth(plan: ScenePlan, demo_masks, demo_amodal, live_masks, live_amodal, kp
         ref0 = ref_f = plan.T_wo_demo[0, 1]
         ref_live = plan.T_wo_live[1]
         # dual object: the trajectory ends following the secondary object's relative pose
-        exe_f = plan.T_wo_live[1] @ invert(plan.T_wo_demo[0, 1]) @ o1_f
+        T_move = plan.T_wo_live[1] @ invert(plan.T_wo_demo[0, 1])
     else:
         ref0 = ref_f = o1_0
         ref_live = plan.T_wo_live[0]
-        exe_f = plan.T_wo_live[0] @ invert(o1_0) @ o1_f
+        T_move = plan.T_wo_live[0] @ invert(o1_0)
+    exe_f = T_move @ o1_f
+    path = plan.T_wo_demo[:, 0]  # obj1's path (for goals with a path criterion)
     results = {}
-    for key, (a, b) in {"demo_initial": (o1_0, ref0), "demo_final": (o1_f, ref_f),
-                        "ideal_transfer": (exe_f, ref_live)}.items():
-        results[key] = goal_satisfied(goal, a, b)[1]
+    for key, (a, b, pth) in {"demo_initial": (o1_0, ref0, path[:1]), "demo_final": (o1_f, ref_f, path),
+                             "ideal_transfer": (exe_f, ref_live, T_move @ path)}.items():
+        results[key] = goal_satisfied(goal, a, b, path_w_obj1=pth)[1]
     prim_desc = [p.describe() for p in plan.prims_demo]
     truth = {
         "format_version": FORMAT_VERSION,
@@ -719,7 +782,7 @@ def _truth(plan: ScenePlan, demo_masks, demo_amodal, live_masks, live_amodal, kp
         "num_frames": {"demo": F, "live": L},
         "grasp_frame": plan.grasp_frame,
         "release_frame": plan.release_frame,
-        "phases": list(PHASES),
+        "phases": list(plan.phases),
         "keyframes": plan.keyframes.tolist(),
         "keypoint_names": list(KEYPOINT_NAMES),
         "hand_bones": [list(b) for b in BONES],

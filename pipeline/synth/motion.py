@@ -1,22 +1,30 @@
 """The demonstrator's hand motion: key poses of the pinch frame, timed and interpolated.
 
-Phases (keyframe k -> k+1), in this order::
+Phases (keyframe k -> k+1), in this order (``ALL_PHASES``)::
 
-    0 approach  start -> pre-grasp (``pregrasp`` m back along the approach axis), hand open
-    1 descend   pre-grasp -> grasp pose (pinch point in the object), hand open
-    2 close     hand closes on the object (pose held); the last frame is ``grasp_frame``
-    3 lift      straight up to the carry height
-    4 carry     to above the target (straight line at constant height)
-    5 place     straight down to the target pose
-    6 hold      pose held, hand closed; the last frame is ``release_frame``
-    7 open      hand opens (pose held)
-    8 retreat   back along the approach axis and away
+    approach  start -> pre-grasp (``pregrasp`` m back along the approach axis), hand open
+    descend   pre-grasp -> grasp pose (pinch point in the object), hand open
+    close     hand closes on the object (pose held); its last frame is ``grasp_frame``
+    lift      straight up to the carry height
+    carry     to above the target (straight line at constant height)
+    place     straight down to the target pose
+    wipe      (only with a :class:`Wipe`) back and forth on the support surface, ending at
+              the target pose again
+    hold      pose held, hand closed; its last frame is ``release_frame``
+    open      hand opens (pose held)
+    retreat   back along the approach axis and away
+
+A demo without a wipe has the nine phases of ``PHASES`` (indices 0-8, as before the wipe
+phase existed); one with a wipe has the ten of ``WIPE_PHASES``. ``DemoMotion.phases`` names
+the list a demo's ``phase`` indices refer to.
 
 Between ``grasp_frame`` and ``release_frame`` (inclusive) the object is rigidly attached to the
-pinch frame; before it rests at its start pose, after it at its target pose. Segments are
-interpolated with a minimum-jerk profile (translation linear, rotation SLERP, both with the
-profile's weight); free segments (approach, descend, carry, retreat) get a small smooth wobble
-that vanishes at their ends, so that the hand does not move like a robot.
+pinch frame (through the wipe too); before it rests at its start pose, after it at its target
+pose (or, let go ``drop`` above where it comes to rest, it falls straight down onto that over
+the next ``FALL_FRAMES`` frames). Segments are interpolated with a minimum-jerk profile (translation linear, rotation SLERP,
+both with the profile's weight; the wipe follows its strokes with the same profile); free
+segments (approach, descend, carry, retreat) get a small smooth wobble that vanishes at their
+ends, so that the hand does not move like a robot.
 """
 from __future__ import annotations
 
@@ -27,11 +35,32 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import make_T, rot_z, slerp_T, so3_exp
 
-PHASES: tuple[str, ...] = ("approach", "descend", "close", "lift", "carry", "place", "hold", "open", "retreat")
-# keyframe times as fractions of the demo; 10 keyframes bound the 9 phases
+ALL_PHASES: tuple[str, ...] = ("approach", "descend", "close", "lift", "carry", "place", "wipe", "hold",
+                                "open", "retreat")
+PHASES: tuple[str, ...] = tuple(p for p in ALL_PHASES if p != "wipe")
+WIPE_PHASES: tuple[str, ...] = ALL_PHASES
+# keyframe times as fractions of the demo; n + 1 keyframes bound the n phases
 _KEY_FRACTIONS = np.array([0.0, 0.22, 0.31, 0.37, 0.46, 0.67, 0.78, 0.82, 0.87, 1.0])
-_WOBBLY = {0, 1, 4, 8}
+# with a wipe: everything a little quicker, a quarter of the demo for the strokes
+_KEY_FRACTIONS_WIPE = np.array([0.0, 0.17, 0.24, 0.29, 0.36, 0.50, 0.58, 0.82, 0.86, 0.89, 1.0])
+_WOBBLY = {"approach", "descend", "carry", "retreat"}
 MIN_FRAMES = 12
+FALL_FRAMES = 2  # a drop of ~0.1 m takes ~0.15 s: one or two frames at 10 fps
+
+
+@dataclasses.dataclass(frozen=True)
+class Wipe:
+    """Wiping strokes on the support surface: ``strokes`` back-and-forth cycles, each from the
+    target pose ``length / 2`` along ``direction_w`` (a horizontal unit vector in the world), to
+    ``length / 2`` the other way and back. The pinch path travels ``2 · strokes · length`` [m]."""
+
+    direction_w: tuple[float, float, float]
+    length: float  # [m] peak to peak
+    strokes: int
+
+    @property
+    def travel(self) -> float:
+        return 2.0 * self.strokes * self.length
 
 
 def min_jerk(s):
@@ -39,11 +68,12 @@ def min_jerk(s):
     return s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
-def key_frames(n_frames: int, rng: np.random.Generator | None = None) -> np.ndarray:
-    """Frame index of each keyframe, strictly increasing, first 0 and last n_frames - 1."""
+def key_frames(n_frames: int, rng: np.random.Generator | None = None, wipe: bool = False) -> np.ndarray:
+    """Frame index of each keyframe, strictly increasing, first 0 and last n_frames - 1
+    (10 keyframes, or 11 with a wipe phase)."""
     if n_frames < MIN_FRAMES:
         raise InputError(f"a demo needs at least {MIN_FRAMES} frames, got {n_frames}")
-    f = _KEY_FRACTIONS.copy()
+    f = (_KEY_FRACTIONS_WIPE if wipe else _KEY_FRACTIONS).copy()
     if rng is not None:
         f[1:-1] += rng.uniform(-0.015, 0.015, len(f) - 2)
     k = np.round(f * (n_frames - 1)).astype(int)
@@ -64,7 +94,8 @@ class DemoMotion:
     grasp_frame: int
     release_frame: int
     T_w_obj: np.ndarray  # (F, 4, 4) the manipulated object
-    keyframes: np.ndarray  # (10,) frame indices
+    keyframes: np.ndarray  # (len(phases) + 1,) frame indices
+    phases: tuple[str, ...] = PHASES  # the names ``phase`` indexes
 
 
 def _translate_w(d) -> np.ndarray:
@@ -74,11 +105,13 @@ def _translate_w(d) -> np.ndarray:
 def plan_motion(n_frames: int, rng: np.random.Generator, *, T_w_o_start: np.ndarray,
                 T_w_o_target: np.ndarray, T_o_pinch: np.ndarray, grasp_tilt: float,
                 lift: float, width: float, open_width: float, R_wb: np.ndarray,
-                pregrasp: float = 0.09) -> DemoMotion:
+                pregrasp: float = 0.09, wipe: Wipe | None = None, drop: float = 0.0) -> DemoMotion:
     """Key poses and per-frame pinch poses / apertures / object poses for one demonstration.
 
     ``R_wb``: rotation of the robot base in the world (start / retreat offsets are given in the
-    robot's frame: the demonstrator stands at the robot's right).
+    robot's frame: the demonstrator stands at the robot's right). ``wipe``: strokes after the
+    place phase (see :class:`Wipe`); None for a plain pick and place. ``drop`` [m]: the object,
+    let go at ``T_w_o_target``, falls this far straight down after the release.
     """
     tilt = make_T(so3_exp(np.array([0.0, grasp_tilt, 0.0])))
     T_grasp = T_w_o_start @ T_o_pinch @ tilt
@@ -100,7 +133,12 @@ def plan_motion(n_frames: int, rng: np.random.Generator, *, T_w_o_start: np.ndar
     poses = [T_start, T_pre, T_grasp, T_grasp, T_lift, T_above, T_place, T_place, T_place, T_retreat]
     apert = [open_width + 0.01, open_width, open_width, width, width, width, width, width, open_width,
              open_width + 0.01]
-    k = key_frames(n_frames, rng)
+    phases = PHASES
+    if wipe is not None:  # the wipe ends where it started: one more keyframe at the target pose
+        phases = WIPE_PHASES
+        poses.insert(7, T_place)
+        apert.insert(7, width)
+    k = key_frames(n_frames, rng, wipe=wipe is not None)
     F = n_frames
     T = np.zeros((F, 4, 4))
     ap = np.zeros(F)
@@ -111,8 +149,11 @@ def plan_motion(n_frames: int, rng: np.random.Generator, *, T_w_o_start: np.ndar
         idx = np.arange(i0, i1 + 1)
         s = (idx - i0) / (i1 - i0)
         w = min_jerk(s)
-        T_seg = slerp_T(poses[j], poses[j + 1], w)
-        if j in _WOBBLY:
+        if phases[j] == "wipe":
+            T_seg = _wipe_segment(T_place, wipe, w)
+        else:
+            T_seg = slerp_T(poses[j], poses[j + 1], w)
+        if phases[j] in _WOBBLY:
             env = np.sin(np.pi * s)[:, None]
             freq = rng.uniform(0.5, 1.5, (2, 3))
             ph = rng.uniform(0, 2 * np.pi, (2, 3))
@@ -126,15 +167,28 @@ def plan_motion(n_frames: int, rng: np.random.Generator, *, T_w_o_start: np.ndar
         T[idx] = T_seg
         ap[idx] = apert[j] + (apert[j + 1] - apert[j]) * w
         phase[idx[:-1]] = j
-    phase[-1] = len(PHASES) - 1
-    grasp_frame, release_frame = int(k[3]), int(k[7])
+    phase[-1] = len(phases) - 1
+    grasp_frame, release_frame = int(k[phases.index("lift")]), int(k[phases.index("open")])
     T_pinch_o = np.linalg.inv(T_grasp) @ T_w_o_start
     T_obj = np.zeros((F, 4, 4))
     T_obj[:grasp_frame] = T_w_o_start
     for i in range(grasp_frame, release_frame + 1):
         T_obj[i] = T[i] @ T_pinch_o
     T_obj[release_frame + 1:] = T_obj[release_frame]
-    return DemoMotion(T, ap, phase, grasp_frame, release_frame, T_obj, k)
+    for n in range(1, FALL_FRAMES + 1):  # free fall: the height lost grows with the time squared
+        T_obj[release_frame + n:, 2, 3] = T_obj[release_frame, 2, 3] - drop * (n / FALL_FRAMES) ** 2
+    return DemoMotion(T, ap, phase, grasp_frame, release_frame, T_obj, k, phases)
+
+
+def _wipe_segment(T_place: np.ndarray, wipe: Wipe, w: np.ndarray) -> np.ndarray:
+    """Pinch poses (n, 4, 4) of the wiping strokes: the target pose shifted along the stroke
+    direction by ``length / 2 · sin(2π · strokes · w)`` (w: the segment's profile, 0 -> 1, so
+    the strokes start and end at rest)."""
+    d = np.asarray(wipe.direction_w, dtype=np.float64)
+    off = 0.5 * wipe.length * np.sin(2.0 * np.pi * wipe.strokes * np.asarray(w))
+    out = np.broadcast_to(T_place, (len(off), 4, 4)).copy()
+    out[:, :3, 3] += off[:, None] * d
+    return out
 
 
 def _about_z(T: np.ndarray, angle: float) -> np.ndarray:
