@@ -101,7 +101,8 @@ def method_summary(rows: list[dict]) -> dict:
             "e_rot_mean": _mean([r["tracking"]["e_rot"] for r in executed]),
             "e_trans_mean": _mean([r["tracking"]["e_trans"] for r in executed]),
             "live_side_s_median": _median([r["seconds"].get("live_side") for r in rows if r["seconds"].get("stage2")]),
-            "seconds_median": {k: _median([r["seconds"].get(k) for r in rows])
+            # over the trials that got as far as a Stage II plan (a stop at the look has no plan times)
+            "seconds_median": {k: _median([r["seconds"].get(k) for r in rows if r["seconds"].get("stage2")])
                                for k in ("segment", "align", "stage1", "align2", "stage2", "toppra", "live_side")}}
 
 
