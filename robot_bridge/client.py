@@ -8,7 +8,7 @@ One zenoh session (peer or client mode, endpoints configurable, loopback by defa
   (:class:`PlanHandle`), then collects the executed trajectory the robot reports;
 - drives the base to a pose with the non-holonomic controller of :mod:`robot_bridge.base_control`
   on the robot's odometry;
-- sends gripper commands, e-stop and its clear;
+- sends gripper and head commands, e-stop and its clear;
 - subscribes to joint states, odometry, status and the head camera (frames assembled by stamp).
 
 Every command carries an 8-byte zenoh attachment with the console's wall-clock publish time
@@ -204,7 +204,8 @@ class ZenohRobot(Robot):
         cmd = {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.REAL_TIME,
                "express": True}
         self._pubs = {name: s.declare_publisher(k.key(name), **cmd)
-                      for name in ("joint_trajectory", "cmd_vel", "gripper_command", "estop", "heartbeat")}
+                      for name in ("joint_trajectory", "cmd_vel", "gripper_command", "estop", "heartbeat",
+                                   "head_command")}
         subs = {"joint_states": (M.JointStateMsg, self._on_joint_state), "odom": (M.OdometryMsg, self._on_odom),
                 "status": (M.DiagnosticMsg, self._on_status), "plan_status": (M.DiagnosticMsg, self._on_plan_status),
                 "executed_trajectory": (M.JointTrajectoryMsg, self._on_executed),
@@ -570,6 +571,33 @@ class ZenohRobot(Robot):
                 last = g
             time.sleep(0.02)
         return last if last is not None else float("nan")
+
+    def move_head(self, pan: float, tilt: float, wait: float | None = None, tol: float = 0.005) -> tuple[float, float]:
+        """Point the head: (pan, tilt) [rad] as a one-point JointTrajectory on
+        ``head_controller/joint_trajectory``. With ``wait`` [s] block until the joint states show
+        the head there (within ``tol``) and return (pan, tilt) reached; RobotNotAnsweringError
+        when it did not get there in time (a robot without a commandable head)."""
+        self._check_can_move()
+        names = ("head_pan_joint", "head_tilt_joint")
+        target = np.clip([float(pan), float(tilt)], [self.model.lower[n] for n in names],
+                         [self.model.upper[n] for n in names])
+        # time_from_start 0: the controller goes there at its own speed (the sim: velocity limits)
+        self._put("head_command", M.JointTrajectoryMsg(0.0, "", names, np.zeros(1), target[None, :]))
+        if not wait:
+            return float(target[0]), float(target[1])
+        deadline = time.monotonic() + wait
+        now = (math.nan, math.nan)
+        while time.monotonic() < deadline:
+            js = self.joint_state()
+            if js is not None:
+                d = js.as_dict()
+                now = (float(d.get(names[0], math.nan)), float(d.get(names[1], math.nan)))
+                if abs(now[0] - target[0]) < tol and abs(now[1] - target[1]) < tol:
+                    return now
+            time.sleep(0.02)
+        raise RobotNotAnsweringError(f"the head of robot {self.prefix!r} did not reach pan {target[0]:.3f}, "
+                                     f"tilt {target[1]:.3f} rad within {wait:.1f} s (now {now[0]:.3f}, "
+                                     f"{now[1]:.3f}): is its head controller running?")
 
     def drive_base(self, goal, frame: str = "base", cfg: BaseControllerConfig | None = None,
                    timeout: float = 60.0) -> DriveResult:

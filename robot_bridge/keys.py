@@ -65,6 +65,9 @@ TOPICS: tuple[Topic, ...] = (
           "base velocity (linear.x [m/s], angular.z [rad/s]); the robot stops after 0.3 s without one"),
     Topic("gripper_command", "gripper_controller/command", "control_msgs/msg/GripperCommand",
           "console->robot", "per command", "position = finger gap [m] (0 closed, 0.1 open), max_effort [N]"),
+    Topic("head_command", "head_controller/joint_trajectory", "trajectory_msgs/msg/JointTrajectory",
+          "console->robot", "per look", "head_pan_joint / head_tilt_joint [rad]: the head goes to the last "
+          "point (a second look after the base move points the camera at the objects)"),
     Topic("estop", "estop", "std_msgs/msg/Bool", "console->robot", "on demand",
           "true = stop now and latch; false = clear the latch"),
     Topic("heartbeat", "heartbeat", "std_msgs/msg/Header", "console->robot", "20 Hz",

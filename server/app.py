@@ -13,21 +13,36 @@ import json
 import secrets
 import time
 from pathlib import Path
+from typing import Any
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response, StreamingResponse
+from fastapi.responses import (
+    FileResponse,
+    JSONResponse,
+    RedirectResponse,
+    Response,
+    StreamingResponse,
+)
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.errors import DemoFormatError, HRT1Error, InputError
 
 from .config import ConsoleConfig
 from .console import Console
-from .executions import ExecutionError
+from .executions import LOOK_FRAMES
 from .jobs import JobError
 from .library import LibraryError, check_name
 from .robot_service import RobotOffline
-from .schemas import ApprovalRequest, CaptureBegin, ExecutionRequest, JobRequest, VoiceRequest, errors
+from .schemas import (
+    ApprovalRequest,
+    CaptureBegin,
+    ExecutionRequest,
+    JobRequest,
+    VoiceRequest,
+    errors,
+)
 from .store import JOB_FINAL
 
 WEBUI = Path(__file__).resolve().parents[1] / "webui"
@@ -35,6 +50,20 @@ WEBUI = Path(__file__).resolve().parents[1] / "webui"
 
 class AuthError(Exception):
     pass
+
+
+class TrajectoryRequest(BaseModel):
+    """Body of optimize-trajectory (all optional)."""
+
+    model_config = ConfigDict(extra="forbid")
+    closed_loop: bool = Field(True, description="look again from the new base pose and plan Stage II from the "
+                                                "re-aligned poses (default); false: the first look's reference "
+                                                "moved by odometry (the paper's open loop)")
+    frames: int = Field(LOOK_FRAMES, ge=1, le=30, description="live frames of the second look (N)")
+    flag_below: float | None = Field(None, ge=0.0, le=1.0,
+                                     description="flag threshold of the second look's poses; default: the "
+                                                 "alignment's own calibrated threshold")
+    params: dict[str, Any] = Field(default_factory=dict, description="Stage II parameters, e.g. {'method': 'hrt1'}")
 
 
 def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI:
@@ -168,9 +197,17 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
     @app.post("/api/demos/import", tags=["demos"], dependencies=[W], status_code=201,
               responses=errors(401, 409, 413, 415, 422))
     async def import_demo(request: Request, name: str | None = Query(None, description="name of the new demo"),
-                          overwrite: bool = False):
+                          overwrite: bool = False,
+                          rgb_topic: str | None = Query(None, description="bag: colour topic (default the Fetch's "
+                                                                           "/head_camera/rgb/image_raw)"),
+                          depth_topic: str | None = Query(None, description="bag: depth topic (default "
+                                                                             "/head_camera/depth_registered/image_raw)"),
+                          fps: float | None = Query(None, gt=0, description="bag: demo frame rate [Hz] (default 10)"),
+                          max_frames: int | None = Query(None, ge=1, description="bag: at most this many frames"),
+                          task: str | None = Query(None, description="bag: the demo's task text")):
         """A zipped demo folder (``application/zip`` body or multipart field ``file``) or a ROS bag
-        (``.bag`` / ``.mcap`` / ``.db3``, imported by a job)."""
+        (``.bag`` / ``.mcap`` / ``.db3`` file name, imported by an ``import_bag`` job: the answer
+        names the job; its record says why a bag could not be read)."""
         if name is not None:
             check_name(name)
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -205,7 +242,9 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
             up.mkdir(parents=True, exist_ok=True)
             path = up / f"{base}-{int(time.time())}{Path(filename).suffix.lower()}"
             path.write_bytes(body)
-            job = await run(console.jobs.submit, "import_bag", {"bag": str(path), "name": base}, {})
+            params = {k: v for k, v in (("rgb_topic", rgb_topic), ("depth_topic", depth_topic), ("fps", fps),
+                                        ("max_frames", max_frames), ("task", task)) if v is not None}
+            job = await run(console.jobs.submit, "import_bag", {"bag": str(path), "name": base}, params)
             return {"name": base, "job": job}
         return await run(console.library.import_zip, body, name, config.max_upload_bytes, overwrite)
 
@@ -330,8 +369,13 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
 
     @app.post("/api/executions/{ex_id}/objects/{obj}/approve", tags=["executions"], dependencies=[W],
               responses=errors(401, 404, 409, 422))
-    async def approve(ex_id: str, obj: str, req: ApprovalRequest):
-        return await run(console.executions.approve, ex_id, obj, req.approved, req.note)
+    async def approve(ex_id: str, obj: str, req: ApprovalRequest,
+                      look: str = Query("first", pattern="^(first|second)$",
+                                        description="'first': the pose of the execution's live frames; "
+                                                    "'second': the second look's after the base move")):
+        """The operator's pose check. A second-look pose that the alignment flags stops the
+        execution until it is approved here with ``?look=second``."""
+        return await run(console.executions.approve, ex_id, obj, req.approved, req.note, look)
 
     @app.post("/api/executions/{ex_id}/optimize-base", tags=["executions"], dependencies=[W], status_code=202,
               responses=errors(401, 404, 409))
@@ -344,9 +388,16 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
         return await run(console.executions.move_base, ex_id)
 
     @app.post("/api/executions/{ex_id}/optimize-trajectory", tags=["executions"], dependencies=[W],
-              status_code=202, responses=errors(401, 404, 409))
-    async def optimize_trajectory(ex_id: str):
-        return await run(console.executions.optimize_trajectory, ex_id)
+              status_code=202, responses=errors(401, 404, 409, 422, 503))
+    async def optimize_trajectory(ex_id: str, req: TrajectoryRequest | None = None):
+        """Stage II. By default closed loop: the robot looks again from the new base pose (head
+        pointed at the objects, ``frames`` new frames, segmentation and alignment jobs) and the
+        trajectory is planned from the re-aligned poses; a flagged new pose waits for the
+        operator (``objects/{obj}/approve?look=second``). ``closed_loop: false`` plans from the
+        first look moved by odometry."""
+        req = req or TrajectoryRequest()
+        return await run(console.executions.optimize_trajectory, ex_id, req.params, req.closed_loop, req.frames,
+                         req.flag_below)
 
     @app.post("/api/executions/{ex_id}/execute", tags=["executions"], dependencies=[W], status_code=202,
               responses={**errors(401, 404, 409, 503), 200: {"description": "already running or done: unchanged"}})

@@ -114,6 +114,33 @@ class RobotService:
     def observation(self):
         return self.require().get_observation()
 
+    def record_look(self, out: Path, frames: int, meta, timeout: float = 30.0) -> int:
+        """``frames`` new RGB-D frames with their camera poses, taken after this call, into the
+        demo-layout folder ``out`` (the second look after the base move). The first new frame is
+        skipped: it may have been exposed while the head was still moving. Raises RobotOffline
+        (nothing written) when the camera stops sending or sends no camera pose."""
+        from pipeline.demo_store import DemoWriter
+
+        r = self.require()
+        latest = r.latest_frame()
+        newer = latest.stamp if latest is not None else -math.inf
+        got, skip = [], True
+        t_end = time.monotonic() + timeout
+        while len(got) < frames:
+            left = t_end - time.monotonic()
+            f = r.wait_frame(min(3.0, left), newer_than=newer) if left > 0 else None
+            if f is None:
+                raise RobotOffline(f"the robot's camera sent {len(got)} of {frames} frames with a camera pose "
+                                   f"within {timeout:.0f} s; nothing was recorded")
+            newer = f.stamp
+            if not skip and f.T_bc is not None:
+                got.append(f)
+            skip = False
+        with DemoWriter(out, got[0].K, meta) as w:
+            for f in got:
+                w.add_frame(f.rgb, f.depth_mm, np.asarray(f.T_bc))
+        return len(got)
+
     # ------------------------------------------------------------------ camera
 
     def jpeg_frame(self, quality: int = 75) -> tuple[bytes, float] | None:

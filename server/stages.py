@@ -186,7 +186,17 @@ def run_transfer(ctx: JobContext) -> dict:
 
 # ----------------------------------------------------------------------------- align
 
-ALIGN_FLAG_SCORE = 0.5  # poses scored below this are flagged for the operator
+def align_flag_below(params: dict) -> float | None:
+    """The score below which a pose is flagged: the alignment's own calibrated threshold
+    (:class:`pipeline.align.score.ScoreConfig`), unless the job's ``flag_below`` parameter sets
+    another (a stricter check, say); None when pipeline.align is not installed."""
+    if params.get("flag_below") is not None:
+        return float(params["flag_below"])
+    if importlib.util.find_spec("pipeline.align") is None:
+        return None
+    from pipeline.align.score import ScoreConfig
+
+    return float(ScoreConfig().flag_below)
 
 
 def run_align(ctx: JobContext) -> dict:
@@ -209,8 +219,9 @@ def run_align(ctx: JobContext) -> dict:
         if obj not in info["delta_T"]:
             raise InputError(f"object {obj!r} not in the scene ({sorted(info['delta_T'])})")
         dT = np.asarray(info["delta_T"][obj], float)
-        return {"object": obj, "delta_T": dT.tolist(), "score": 1.0, "flagged": False,
-                "source": "truth (synthetic ground truth)"}
+        fb = align_flag_below(ctx.params)
+        return {"object": obj, "delta_T": dT.tolist(), "score": 1.0, "flagged": bool(fb is not None and 1.0 < fb),
+                "flag_below": fb, "source": "truth (synthetic ground truth)"}
     if importlib.util.find_spec("pipeline.align") is None:
         raise StageNotInstalled("stage 'align' is not installed (module pipeline.align is missing)")
     from pipeline.align import AlignConfig, RGBDFrame, relative_pose
@@ -241,9 +252,17 @@ def run_align(ctx: JobContext) -> dict:
     df, dm = frames(demo, d_idx)
     lf, lm = frames(live, l_idx)
     ctx.progress(0.3, f"aligning {obj}: {len(df)} demo x {len(lf)} live frames")
-    rp = relative_pose(df, dm, lf, lm, demo.K, AlignConfig())
+    cfg = AlignConfig()
+    if ctx.params.get("flag_below") is not None:
+        from pipeline.align.score import ScoreConfig
+
+        cfg = dataclasses.replace(cfg, score=dataclasses.replace(ScoreConfig(),
+                                                                 flag_below=float(ctx.params["flag_below"])))
+    rp = relative_pose(df, dm, lf, lm, demo.K, cfg, K_live=live.K)
+    # the flag is the alignment's own (RelativePose.flagged, its calibrated threshold)
     return {"object": obj, "delta_T": np.asarray(rp.T_delta).tolist(), "score": float(rp.score),
-            "flagged": bool(rp.flagged), "source": f"align ({rp.estimator})", "time_s": rp.time_s}
+            "flagged": bool(rp.flagged), "flag_below": float(cfg.score.flag_below),
+            "source": f"align ({rp.estimator})", "time_s": rp.time_s}
 
 
 # ----------------------------------------------------------------------------- reference + planning
@@ -288,6 +307,61 @@ def live_points_b(live_root: Path, stride: int = 6, voxel: float = 0.02, exclude
     return scene_points_b(live.depth_m(0), live.K, live.T_bc(0), ex, stride=stride, voxel=voxel)
 
 
+# ----------------------------------------------------------------------------- the second look
+
+def object_points_b(live_root: Path, obj: str, i: int = 0) -> np.ndarray:
+    """(P, 3) [m] the points of ``obj``'s mask in live frame ``i``, in that frame's base frame."""
+    from pipeline.demo_store import open_demo
+    from pipeline.scene_cloud import scene_points_b
+
+    live = open_demo(live_root, check="structure")
+    m = live.mask(obj, i)
+    if m is None:
+        raise InputError(f"{live_root}: no mask of {obj!r} on frame {i} (run 'understand' on it first)")
+    return scene_points_b(live.depth_m(i), live.K, live.T_bc(i), ~m, stride=2, voxel=0.005)
+
+
+def box_prompt(P_b: np.ndarray, T_bc: np.ndarray, K: np.ndarray, shape: tuple[int, int],
+               margin_px: float = 12.0, grow: float = 0.15) -> list[float] | None:
+    """The image box [x0, y0, x1, y1] of base-frame points seen from camera T_bc, grown by
+    ``grow`` of its size (at least ``margin_px``) for the drift it must absorb; None when no point
+    is in view."""
+    from pipeline.geometry import invert, transform_points
+
+    p_c = transform_points(invert(T_bc), P_b)
+    p_c = p_c[p_c[:, 2] > 0.1]
+    if not len(p_c):
+        return None
+    uv = p_c[:, :2] / p_c[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    H, W = shape
+    uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)]
+    if len(uv) < 10:
+        return None
+    lo, hi = uv.min(0), uv.max(0)
+    pad = np.maximum(margin_px, grow * (hi - lo))
+    lo, hi = np.maximum(lo - pad, 0), np.minimum(hi + pad, [W - 1, H - 1])
+    return [round(float(v), 1) for v in (*lo, *hi)]
+
+
+def base_motion_from_looks(T_bc1, dT1, T_bc2, dT2) -> np.ndarray:
+    """T_new_old (old base in the new base frame) as the two looks see it: an object that did not
+    move sits at T_bc1 · ΔT1 · T_co^demo before and T_bc2 · ΔT2 · T_co^demo after the base move."""
+    from pipeline.geometry import invert
+
+    return np.asarray(T_bc2) @ np.asarray(dT2) @ invert(dT1) @ invert(T_bc1)
+
+
+def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> dict:
+    """T_a⁻¹ · T_b in words: dx, dy, dz [m], yaw [rad], translation [m] and rotation [rad]."""
+    from pipeline.geometry import invert, pose_error
+
+    D = invert(T_a) @ np.asarray(T_b)
+    _, dr = pose_error(np.asarray(T_a), np.asarray(T_b))
+    return {"dx_m": float(D[0, 3]), "dy_m": float(D[1, 3]), "dz_m": float(D[2, 3]),
+            "yaw_rad": float(np.arctan2(D[1, 0], D[0, 0])), "translation_m": float(np.linalg.norm(D[:3, 3])),
+            "rotation_rad": float(dr)}
+
+
 def _write_plan(path: Path, plan) -> dict:
     from pipeline.demo_store import write_json_atomic
 
@@ -296,70 +370,102 @@ def _write_plan(path: Path, plan) -> dict:
     return data
 
 
-def run_plan_base(ctx: JobContext) -> dict:
-    """Reference from the approved ΔT of each object, then Stage I (base) + Stage II + TOPP-RA."""
+def build_reference(ctx: JobContext, live_key: str, out_name: str) -> dict:
+    """The live reference from the transfer and each object's ΔT in the live folder
+    ``inputs[live_key]`` (its frame 0's T_bc is the base frame), and the planner's obstacles
+    from that frame; written to ``out_name`` in the execution folder. Stage I uses the first
+    look's; a closed-loop Stage II the second look's (no odometry in it)."""
     from pipeline.demo_store import open_demo, write_npz_atomic
     from pipeline.grasp import read_transfer
-    from pipeline.planning import PlanRequest, plan, planning_robot
 
     inp = ctx.inputs
-    exdir = ctx.execution_dir()
-    ctx.progress(0.05, "building the live reference from the approved poses")
     tr = read_transfer(ctx.demo_path(), inp.get("transfer_key"))
-    live = open_demo(ctx.demo_path("live"), check="structure")
-    T_bc = live.T_bc(0)
+    live = open_demo(ctx.demo_path(live_key), check="structure")
     deltas = {k: np.asarray(v, float) for k, v in inp["deltas"].items()}
     primary = inp["primary"]
     secondary = inp.get("secondary")
     g = int(tr["grasp_frame"]) if int(tr["grasp_frame"]) >= 0 else None
     r = int(tr["release_frame"]) if int(tr["release_frame"]) >= 0 else None
-    T_be, idx = live_reference(tr["T_ce"], tr["ok"].astype(bool), T_bc, deltas[primary],
+    T_be, idx = live_reference(tr["T_ce"], tr["ok"].astype(bool), live.T_bc(0), deltas[primary],
                                deltas.get(secondary) if secondary else None, g, r)
     if len(T_be) < 2:
         raise InputError("the transfer has fewer than 2 usable gripper poses; rerun transfer")
-    points = live_points_b(ctx.demo_path("live"), exclude=tuple(k for k in (primary,) if k)) \
-        if ctx.params.get("collision", True) else None
+    points = live_points_b(ctx.demo_path(live_key), exclude=(primary,)) if ctx.params.get("collision", True) \
+        else np.zeros((0, 3))
     gi = int(np.searchsorted(idx, g)) if g is not None else None
     ri = int(np.searchsorted(idx, r)) if r is not None else None
     gi = None if gi is not None and gi >= len(idx) else gi
     ri = None if ri is not None and ri >= len(idx) else ri
     torso = float(inp.get("torso", 0.0))
-    q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
-    write_npz_atomic(exdir / "reference.npz", T_be=T_be, demo_index=idx, points_b=points if points is not None
-                     else np.zeros((0, 3)), torso_lift=np.float64(torso),
-                     grasp_index=np.int64(-1 if gi is None else gi), release_index=np.int64(-1 if ri is None else ri))
-    ctx.progress(0.2, f"Stage I: base pose with {len(T_be)} waypoints")
+    write_npz_atomic(ctx.execution_dir() / out_name, T_be=T_be, demo_index=idx, points_b=points,
+                     torso_lift=np.float64(torso), grasp_index=np.int64(-1 if gi is None else gi),
+                     release_index=np.int64(-1 if ri is None else ri))
+    return {"T_be": T_be, "demo_index": idx, "points_b": points, "torso_lift": torso,
+            "grasp_index": -1 if gi is None else gi, "release_index": -1 if ri is None else ri}
+
+
+def _request(T_be, points, q_start, torso: float, gi: int, ri: int):
+    from pipeline.planning import PlanRequest, planning_robot
+
     robot = planning_robot(round(torso, 6))
-    req = PlanRequest.build(T_be, points_b=points if points is not None and len(points) else None, q_start=q_start,
-                            torso_lift=torso, grasp_index=gi, release_index=ri, lower=robot.lower, upper=robot.upper)
+    return PlanRequest.build(T_be, points_b=points if points is not None and len(points) else None,
+                             q_start=q_start, torso_lift=torso, grasp_index=None if gi < 0 else gi,
+                             release_index=None if ri < 0 else ri, lower=robot.lower, upper=robot.upper)
+
+
+def run_plan_base(ctx: JobContext) -> dict:
+    """Reference from the approved ΔT of each object, then Stage I (base) + Stage II + TOPP-RA."""
+    from pipeline.planning import plan
+
+    inp = ctx.inputs
+    exdir = ctx.execution_dir()
+    ctx.progress(0.05, "building the live reference from the approved poses")
+    ref = build_reference(ctx, "live", "reference.npz")
+    T_be, torso = ref["T_be"], ref["torso_lift"]
+    q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
+    ctx.progress(0.2, f"Stage I: base pose with {len(T_be)} waypoints")
+    req = _request(T_be, ref["points_b"], q_start, torso, ref["grasp_index"], ref["release_index"])
     t0 = time.perf_counter()
     res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=False)
     data = _write_plan(exdir / "plan_stage1.json", res)
     ctx.progress(1.0, "base optimized")
     return {"base": data["base"], "plan": "plan_stage1.json", "seconds": time.perf_counter() - t0,
             "waypoints": len(T_be), "metrics": data["metrics"], "solver": data["solver"],
-            "points": 0 if points is None else int(len(points))}
+            "points": len(ref["points_b"])}
 
 
 def run_plan_joints(ctx: JobContext) -> dict:
-    """Stage II in the base frame reached after the base motion (T_b'b from odometry)."""
-    from pipeline.planning import PlanRequest, plan, planning_robot
+    """Stage II in the base frame reached after the base motion.
+
+    Closed loop (``inputs.closed_loop``, the console's default): the reference is rebuilt from the
+    second look (its live folder ``inputs.live``, its ΔT per object), so it is in the new base
+    frame as perceived from there. Open loop (the paper): the first look's reference moved into
+    the new base frame by the odometry's ``inputs.T_new_old`` (odometry drift goes into the arm's
+    trajectory)."""
+    from pipeline.planning import plan
 
     inp = ctx.inputs
     exdir = ctx.execution_dir()
-    with np.load(exdir / "reference.npz") as z:
-        ref = {k: z[k] for k in z.files}
-    T_nb = np.asarray(inp["T_new_old"], float)  # old base in the new base frame
-    T_be = T_nb[None] @ ref["T_be"]
-    P = ref["points_b"]
-    P = P @ T_nb[:3, :3].T + T_nb[:3, 3] if len(P) else None
+    closed = bool(inp.get("closed_loop"))
+    if closed:
+        ctx.progress(0.05, f"building the reference from the second look ({inp.get('live')})")
+        ref = build_reference(ctx, "live", "reference_look2.npz")
+        T_be, P = ref["T_be"], ref["points_b"]
+        gi, ri = ref["grasp_index"], ref["release_index"]
+    else:
+        if inp.get("T_new_old") is None:
+            raise InputError("plan_joints: open loop needs input 'T_new_old' (the odometry's base motion)")
+        with np.load(exdir / "reference.npz") as z:
+            ref = {k: z[k] for k in z.files}
+        T_nb = np.asarray(inp["T_new_old"], float)  # old base in the new base frame
+        T_be = T_nb[None] @ ref["T_be"]
+        P = ref["points_b"]
+        P = P @ T_nb[:3, :3].T + T_nb[:3, 3] if len(P) else P
+        gi, ri = int(ref["grasp_index"]), int(ref["release_index"])
     torso = float(inp.get("torso", float(ref["torso_lift"])))
-    gi, ri = int(ref["grasp_index"]), int(ref["release_index"])
-    robot = planning_robot(round(torso, 6))
     q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
-    req = PlanRequest.build(T_be, points_b=P, q_start=q_start, torso_lift=torso, grasp_index=None if gi < 0 else gi,
-                            release_index=None if ri < 0 else ri, lower=robot.lower, upper=robot.upper)
-    ctx.progress(0.2, f"Stage II: joint trajectory over {len(T_be)} waypoints")
+    req = _request(T_be, P, q_start, torso, gi, ri)
+    ctx.progress(0.2, f"Stage II: joint trajectory over {len(T_be)} waypoints ({'closed' if closed else 'open'} loop)")
     t0 = time.perf_counter()
     res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=True)
     data = _write_plan(exdir / "plan_stage2.json", res)
@@ -368,11 +474,17 @@ def run_plan_joints(ctx: JobContext) -> dict:
     checks = {"status": s["status"], "limits_ok": max(s["timed_max_ratios"]) <= 1.02,  # the robot accepts 2 % over
               "collision_ok": s["min_clearance_m"] is None or s["min_clearance_m"] > -1e-3}
     return {"plan": "plan_stage2.json", "seconds": time.perf_counter() - t0, "metrics": data["metrics"],
-            "solver": s, "duration_s": data["timed"]["t"][-1], "checks": checks,
+            "solver": s, "duration_s": data["timed"]["t"][-1], "checks": checks, "closed_loop": closed,
+            "reference": "reference_look2.npz" if closed else "reference.npz",
             "passed": bool(checks["limits_ok"] and checks["collision_ok"])}
 
 
 # ----------------------------------------------------------------------------- import
+
+#: the Fetch head camera's topics (what its own recordings hold); the import endpoint can override them
+FETCH_BAG_TOPICS = {"rgb_topic": "/head_camera/rgb/image_raw",
+                    "depth_topic": "/head_camera/depth_registered/image_raw"}
+
 
 def run_import_bag(ctx: JobContext) -> dict:
     from pipeline.bag_import import BagImportConfig, import_bag
@@ -380,7 +492,11 @@ def run_import_bag(ctx: JobContext) -> dict:
     bag = Path(ctx.inputs["bag"])
     out = ctx.data / "demos" / ctx.inputs["name"]
     cfg_fields = {f.name for f in dataclasses.fields(BagImportConfig)}
-    cfg = BagImportConfig(**{k: v for k, v in ctx.params.items() if k in cfg_fields})
+    unknown = sorted(set(ctx.params) - cfg_fields)
+    if unknown:
+        raise InputError(f"import_bag: unknown parameter(s) {', '.join(unknown)} (known: {', '.join(sorted(cfg_fields))})")
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in ctx.params.items()}  # JSON lists -> tuples
+    cfg = BagImportConfig(**kw)
     ctx.progress(0.05, f"reading {bag.name}")
     report = import_bag(bag, out, cfg, progress=lambda d, n: ctx.progress(0.1 + 0.85 * d / max(n, 1),
                                                                           f"frame {d}/{n}"))
@@ -408,9 +524,9 @@ KINDS: dict[str, JobKind] = {k.name: k for k in (
             {"source": "auto"}),
     JobKind("plan_base", "live reference + Stage I base pose (+ Stage II check)", ("pipeline.planning",),
             run_plan_base, ("demo", "live", "execution", "deltas", "primary"), {"method": "hrt1"}),
-    JobKind("plan_joints", "Stage II joint trajectory + TOPP-RA after the base motion", ("pipeline.planning",),
-            run_plan_joints, ("execution", "T_new_old"), {"method": "hrt1"}),
+    JobKind("plan_joints", "Stage II joint trajectory + TOPP-RA after the base motion (closed loop: from the "
+            "second look)", ("pipeline.planning",), run_plan_joints, ("execution",), {"method": "hrt1"}),
     JobKind("import_bag", "import a ROS bag into a demo", ("pipeline.bag_import", "rosbags"), run_import_bag,
-            ("bag", "name")),
+            ("bag", "name"), dict(FETCH_BAG_TOPICS)),
     JobKind("selftest", "diagnostic: progress for a few seconds", (), run_selftest, ()),
 )}

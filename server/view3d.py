@@ -241,6 +241,7 @@ class View3D:
                 s.scene.add_frame(f"/objects/{name}/live_pose", position=tuple(T_b_o_live[:3, 3]),
                                   wxyz=tuple(_wxyz(T_b_o_live[:3, :3])), axes_length=0.12, axes_radius=0.006)
                 s.scene.add_label(f"/objects/{name}/live_pose/label", f"{mark}{name} ({appr})")
+        self._draw_second_look(doc)
         # gripper trajectory and hand, in the live base frame
         exdir = data / "executions" / ex_id
         ref = exdir / "reference.npz"
@@ -286,6 +287,37 @@ class View3D:
             self.status_md.content += (f"  \n**Tracking error:** E_trans {1000 * tr['e_trans']:.2f} mm, "
                                        f"E_rot {tr['e_rot']:.4f} rad")
         self.drawn += 1
+
+    def _draw_second_look(self, doc: dict) -> None:
+        """The second look's poses (approve / reject, flagged first) and where it puts the base
+        after the move, beside where odometry puts it (their difference: the drift corrected)."""
+        from pipeline.geometry import invert
+
+        rl = doc.get("relook") or {}
+        s = self.server
+        if not rl.get("objects"):
+            return
+        with self.objects_folder:
+            objs = sorted(rl["objects"].items(), key=lambda kv: (not kv[1].get("flagged", False), kv[0]))
+            for name, o in objs:
+                mark = "⚠ FLAGGED " if o.get("flagged") else ""
+                appr = {True: "approved", False: "rejected", None: "not checked"}[o.get("approved")]
+                score = f"{o['score']:.2f}" if isinstance(o.get("score"), (int, float)) else o.get("status")
+                md = s.gui.add_markdown(f"second look: {mark}**{name}**: score {score}, {appr}")
+                self._obj_buttons.append(md)
+                if rl.get("status") != "awaiting_approval" or o.get("approved") is True:
+                    continue
+                ba = s.gui.add_button(f"Approve {name} (second look)", color="green", disabled=not self.actions_enabled)
+                ba.on_click(lambda _, n=name: self._safe(
+                    lambda: self.console.executions.approve(self.current, n, True, look="second")))
+                self._obj_buttons.append(ba)
+        for key, label in (("T_new_old_odom", "base after the move (odometry)"),
+                           ("T_new_old_look", "base after the move (second look)")):
+            if rl.get(key):
+                T = invert(np.asarray(rl[key], float))
+                s.scene.add_frame(f"/second_look/{key}", position=tuple(T[:3, 3]), wxyz=tuple(_wxyz(T[:3, :3])),
+                                  axes_length=0.15, axes_radius=0.005)
+                s.scene.add_label(f"/second_look/{key}/label", label)
 
     def _preview_reference(self, doc, demo_root: Path, T_bc):
         from pipeline.grasp import read_transfer

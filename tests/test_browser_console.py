@@ -30,11 +30,14 @@ def env(tmp_path_factory):
 
     scene = make_scene(tmp_path_factory.mktemp("scene") / "s", frames=20, live_frames=2)
     root = tmp_path_factory.mktemp("console")
-    # a 1 s heartbeat timeout: two cores shared with software-rendered WebGL starve 0.35 s ones
-    with SimRobotProcess("--camera-fps", "1", "--heartbeat-timeout", "1.0") as sim, \
-            sample_console(root, scene, sim.endpoint) as c:
-        c.wait_robot()
-        yield c, sim
+    # a 1 s heartbeat timeout: two cores shared with software-rendered WebGL starve 0.35 s ones;
+    # the robot stands in the sample's live placement (its second look sees the sample's objects)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HRT1_SIM_SCENE", str(scene))
+        with SimRobotProcess("--camera-fps", "2", "--heartbeat-timeout", "1.0", ready_timeout=60) as sim, \
+                sample_console(root, scene, sim.endpoint) as c:
+            c.wait_robot()
+            yield c, sim
 
 
 @pytest.fixture(scope="module")
@@ -107,8 +110,12 @@ def test_whole_flow_in_the_browser(env, page):
     pg.wait_for_selector("#btn-move:not([disabled])", timeout=60000)
     pg.click("#btn-move")
     pg.wait_for_selector("#btn-traj:not([disabled])", timeout=60000)
-    pg.click("#btn-traj")
-    pg.wait_for_selector("#btn-exec:not([disabled])", timeout=60000)
+    pg.click("#btn-traj")  # closed loop (the default): the second look shows up, then the plan
+    pg.wait_for_selector("#relook-status", timeout=30000)
+    pg.wait_for_selector("#btn-exec:not([disabled])", timeout=90000)
+    assert pg.inner_text("#relook-status") == "approved"
+    assert "drift corrected" in pg.inner_text("#relook-drift") and "closed loop" in pg.inner_text("#traj-info")
+    shot(pg, "035-second-look")
     pg.dblclick("#btn-exec")  # a double click: one execution
     pg.wait_for_selector("#tracking", timeout=60000)
     text = pg.inner_text("#tracking")

@@ -26,11 +26,13 @@ def scene(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def sim():
+def sim(scene):
     from robot_bridge.sim.process import SimRobotProcess
 
-    with SimRobotProcess("--camera-fps", "2") as s:
-        yield s
+    with pytest.MonkeyPatch.context() as mp:  # the robot stands in the sample's live placement
+        mp.setenv("HRT1_SIM_SCENE", str(scene))
+        with SimRobotProcess("--camera-fps", "2", ready_timeout=60) as s:
+            yield s
 
 
 @pytest.fixture(scope="module")
@@ -277,10 +279,12 @@ def test_full_execution_flow(con, cl):
     assert cl.post(f"/api/executions/{eid}/move-base").status_code == 202
     x = wait_for(lambda: (lambda d: d if d["base_motion"]["status"] != "moving" else None)(ex_status(cl, eid)), 60)
     assert x["status"] == "base_moved", x["error"]
-    assert cl.post(f"/api/executions/{eid}/optimize-trajectory").status_code == 202
-    x = wait_for(lambda: (lambda d: d if d["trajectory"]["status"] not in ("queued", "running") else None)(
-        ex_status(cl, eid)), 60)
+    assert cl.post(f"/api/executions/{eid}/optimize-trajectory").status_code == 202  # closed loop: looks again
+    x = wait_for(lambda: (lambda d: d if d["status"] in ("trajectory_planned", "plan_rejected", "base_moved",
+                                                         "awaiting_second_look_approval") else None)(
+        ex_status(cl, eid)), 90)
     assert x["status"] == "trajectory_planned", x["error"]
+    assert x["trajectory"]["closed_loop"] and x["relook"]["status"] == "approved"
     # a double click: one execution
     rs = []
     ts = [threading.Thread(target=lambda: rs.append(cl.post(f"/api/executions/{eid}/execute"))) for _ in range(2)]

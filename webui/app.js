@@ -253,21 +253,23 @@ async function pageExecution(view, exId) {
           <button id="btn-base" class="primary">Optimize base</button>
           <button id="btn-move">Move base</button>
           <button id="btn-traj" class="primary">Optimize trajectory</button>
+          <label title="look again from the new base pose and plan from the re-aligned poses (unchecked: the first look moved by odometry, open loop)"><input type="checkbox" id="closed-loop" checked> closed loop</label>
           <button id="btn-exec" class="primary">Execute</button>
           <div id="ex-plan"></div>
         </div>
+        <div class="panel" id="ex-relook-panel" hidden><h3>Second look (after the base move)</h3><div id="ex-relook"></div></div>
         <div class="panel"><h3>Result</h3><div id="ex-result">not executed yet</div></div>
         <div class="panel"><h3>Record</h3><div class="log" id="ex-steps"></div></div>
       </div>
     </div>`;
-  const post = (what) => async (ev) => {
+  const post = (what, body) => async (ev) => {
     ev.target.disabled = true;
-    try { await api("POST", `/api/executions/${encodeURIComponent(exId)}/${what}`); } catch (e) { /* shown */ }
+    try { await api("POST", `/api/executions/${encodeURIComponent(exId)}/${what}`, body && body()); } catch (e) { /* shown */ }
     refresh();
   };
   $("#btn-base").addEventListener("click", post("optimize-base"));
   $("#btn-move").addEventListener("click", post("move-base"));
-  $("#btn-traj").addEventListener("click", post("optimize-trajectory"));
+  $("#btn-traj").addEventListener("click", post("optimize-trajectory", () => ({ closed_loop: $("#closed-loop").checked })));
   $("#btn-exec").addEventListener("click", post("execute"));
   let lastError = "";
   const refresh = async () => {
@@ -278,27 +280,33 @@ async function pageExecution(view, exId) {
     $("#ex-status").textContent = x.status;
     $("#ex-error").textContent = x.error || "";
     if (x.error && x.error !== lastError) { lastError = x.error; showError(`execution ${exId}: ${x.error}`); }
-    const objs = Object.entries(x.objects).sort((a, b) => (b[1].flagged ? 1 : 0) - (a[1].flagged ? 1 : 0));
-    $("#ex-objects").innerHTML = objs.map(([n, o]) => `<div class="obj" data-object="${esc(n)}">
-      ${o.flagged ? '<span class="badge flag">FLAGGED</span>' : ""}<b>${esc(n)}</b> (${esc(o.role)}):
-      ${o.status === "succeeded" ? `score ${Number(o.score).toFixed(2)} · ${esc(o.source)}` : `<span class="${o.error ? "status-failed" : ""}">${esc(o.error || o.status)}</span>`}
-      · <span class="approval">${o.approved === true ? "approved" : o.approved === false ? "rejected" : "not checked"}</span><br>
-      <button data-approve="${esc(n)}" ${o.status !== "succeeded" ? "disabled" : ""}>Approve</button>
-      <button data-reject="${esc(n)}" ${o.status !== "succeeded" ? "disabled" : ""}>Reject</button></div>`).join("");
-    $("#ex-objects").querySelectorAll("button[data-approve]").forEach((b) => b.addEventListener("click", async () => {
-      await api("POST", `/api/executions/${encodeURIComponent(exId)}/objects/${encodeURIComponent(b.dataset.approve)}/approve`, { approved: true }); refresh(); }));
-    $("#ex-objects").querySelectorAll("button[data-reject]").forEach((b) => b.addEventListener("click", async () => {
-      await api("POST", `/api/executions/${encodeURIComponent(exId)}/objects/${encodeURIComponent(b.dataset.reject)}/approve`, { approved: false }); refresh(); }));
+    $("#ex-objects").innerHTML = objectRows(x.objects, "first", !x.run);
+    const rl = x.relook;
+    $("#ex-relook-panel").hidden = !rl;
+    if (rl) {
+      const d = rl.drift, ev = rl.error_vs_truth;
+      const mm = (v) => (1000 * v).toFixed(1) + " mm", rad = (v) => v.toFixed(4) + " rad";
+      $("#ex-relook").innerHTML = `<div>status <b id="relook-status">${esc(rl.status)}</b>${rl.error ? ` <span class="status-failed">${esc(rl.error)}</span>` : ""}</div>
+        <div>frames: <a href="#/demo/${encodeURIComponent(rl.live)}">${esc(rl.live)}</a> (${rl.frames})${rl.head ? ` · head pan ${rl.head.pan.toFixed(3)}, tilt ${rl.head.tilt.toFixed(3)} rad` : ""}</div>
+        ${d ? `<div id="relook-drift">drift corrected (odometry vs second look): ${mm(d.translation_m)}, ${rad(d.rotation_rad)} (dx ${mm(d.dx_m)}, dy ${mm(d.dy_m)}, yaw ${rad(d.yaw_rad)})</div>` : ""}
+        ${ev ? `<div>vs the simulation's true base motion: odometry ${mm(ev.odometry.translation_m)} / ${rad(ev.odometry.rotation_rad)}, second look ${mm(ev.second_look.translation_m)} / ${rad(ev.second_look.rotation_rad)}</div>` : ""}
+        <div>${objectRows(rl.objects || {}, "second", !x.run && ["awaiting_approval", "approved"].includes(rl.status))}</div>`;
+    }
+    view.querySelectorAll("button[data-approve]").forEach((b) => b.addEventListener("click", () => approve(b.dataset.approve, b.dataset.look, true)));
+    view.querySelectorAll("button[data-reject]").forEach((b) => b.addEventListener("click", () => approve(b.dataset.reject, b.dataset.look, false)));
     const approved = Object.values(x.objects).every((o) => o.approved === true);
     const busy = (s) => s && ["queued", "running", "moving"].includes(s.status);
     $("#btn-base").disabled = !approved || busy(x.base) || !!x.run;
     $("#btn-move").disabled = !(x.base && x.base.status === "succeeded") || busy(x.base_motion) || !!x.run;
     $("#btn-traj").disabled = !(x.base_motion && x.base_motion.status === "succeeded") || busy(x.trajectory) || !!x.run;
     $("#btn-exec").disabled = !(x.trajectory && x.trajectory.status === "succeeded" && x.trajectory.passed) || !!x.run;
+    const rlOk = !(x.trajectory && x.trajectory.closed_loop) || (rl && Object.values(rl.objects || {}).every((o) => o.approved === true));
+    $("#btn-exec").disabled = $("#btn-exec").disabled || !rlOk;
+    $("#btn-traj").disabled = $("#btn-traj").disabled || (rl && ["pointing_head", "capturing", "segmenting", "aligning"].includes(rl.status));
     const b = x.base && x.base.base;
     $("#ex-plan").innerHTML = (b ? `<div>base: x ${b.x.toFixed(3)} m, y ${b.y.toFixed(3)} m, θ ${b.theta.toFixed(3)} rad</div>` : "") +
       (x.base_motion ? `<div>base motion: ${esc(x.base_motion.status)}${x.base_motion.position_error_m != null ? `, ${(1000 * x.base_motion.position_error_m).toFixed(1)} mm off` : ""}</div>` : "") +
-      (x.trajectory ? `<div>trajectory: ${esc(x.trajectory.status)}${x.trajectory.duration_s ? `, ${x.trajectory.duration_s.toFixed(1)} s, checks ${x.trajectory.passed ? "passed" : "FAILED"}` : ""}</div>` : "");
+      (x.trajectory ? `<div id="traj-info">trajectory (${x.trajectory.closed_loop ? "closed loop: from the second look" : "open loop: first look moved by odometry"}): ${esc(x.trajectory.status)}${x.trajectory.duration_s ? `, ${x.trajectory.duration_s.toFixed(1)} s, checks ${x.trajectory.passed ? "passed" : "FAILED"}` : ""}</div>` : "");
     const r = x.run;
     if (r) {
       const t = r.tracking;
@@ -307,8 +315,25 @@ async function pageExecution(view, exId) {
     }
     $("#ex-steps").textContent = (x.steps || []).map((s) => `${new Date(s.ts * 1000).toLocaleTimeString()} ${s.step}: ${s.status} ${Object.keys(s.detail).length ? JSON.stringify(s.detail) : ""}`).join("\n");
   };
+  const approve = async (obj, look, ok) => {
+    try {
+      await api("POST", `/api/executions/${encodeURIComponent(exId)}/objects/${encodeURIComponent(obj)}/approve?look=${look}`, { approved: ok });
+    } catch (e) { /* shown */ }
+    refresh();
+  };
   await refresh();
   state.timers.push(setInterval(refresh, 700));
+}
+
+// one line per object pose (flagged first): score against the alignment's own flag threshold, approval buttons
+function objectRows(objects, look, enabled) {
+  const objs = Object.entries(objects).sort((a, b) => (b[1].flagged ? 1 : 0) - (a[1].flagged ? 1 : 0));
+  return objs.map(([n, o]) => `<div class="obj" data-object="${esc(n)}" data-look="${look}">
+    ${o.flagged ? '<span class="badge flag">FLAGGED</span>' : ""}<b>${esc(n)}</b> (${esc(o.role)}):
+    ${o.status === "succeeded" ? `score ${Number(o.score).toFixed(2)}${o.flag_below != null ? ` (flagged below ${Number(o.flag_below).toFixed(2)})` : ""} · ${esc(o.source)}` : `<span class="${o.error ? "status-failed" : ""}">${esc(o.error || o.status)}</span>`}
+    · <span class="approval">${o.approved === true ? (o.approved_by === "auto" ? "approved (auto: not flagged)" : "approved") : o.approved === false ? "rejected" : "not checked"}</span><br>
+    <button data-approve="${esc(n)}" data-look="${look}" ${o.status !== "succeeded" || !enabled ? "disabled" : ""}>Approve</button>
+    <button data-reject="${esc(n)}" data-look="${look}" ${o.status !== "succeeded" || !enabled ? "disabled" : ""}>Reject</button></div>`).join("");
 }
 
 // ---------------------------------------------------------------- robot

@@ -6,12 +6,26 @@ dropped there) and queue it with its receive time; the control thread applies th
 state, status and plan events at their rates; the camera thread renders and publishes the head
 camera's RGB-D at ``camera_fps``. All stamps the robot sends are its wall clock plus
 ``clock_offset`` (0 unless simulating clock skew); its own timing uses only the monotonic clock.
+
+The head is commanded like a ROS 2 Fetch's ``head_controller``: a JointTrajectory of
+``head_pan_joint`` / ``head_tilt_joint`` on ``head_controller/joint_trajectory``; the head goes
+to the last point at the joints' velocity limits (refused under e-stop or without a heartbeat).
+
+``scene`` (or the environment variable ``HRT1_SIM_SCENE``): a synthetic scene folder (``hrt1
+synth`` / the console's sample, with ``truth/``). The robot then stands in that scene's *live*
+placement: the base where the live frames were taken (odom = the scene's world frame), torso and
+head as then, the scene's own objects on its table, and the head camera renders them with the
+scene's renderer, materials and depth noise, so what it sees is what the live frames show (a
+second look after a base move sees the same objects from the new pose).
 """
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
+import multiprocessing as mp
+import os
 import queue
 import struct
 import threading
@@ -20,6 +34,7 @@ import time
 import numpy as np
 
 from .. import messages as M
+from ..errors import BridgeError
 from ..keys import KeySpace
 from ..plan import TrajectoryPlan
 from ..session import ZenohConfig, open_session
@@ -38,7 +53,11 @@ _COMMANDS = {
     "gripper_command": M.GripperCommandMsg,
     "estop": M.BoolMsg,
     "heartbeat": M.HeartbeatMsg,
+    "head_command": M.JointTrajectoryMsg,
 }
+
+HEAD_JOINTS = ("head_pan_joint", "head_tilt_joint")
+SCENE_ENV = "HRT1_SIM_SCENE"
 
 
 def unpack_pub_time(attachment) -> int | None:
@@ -55,17 +74,35 @@ class SimRobotNode:
     """A running simulated robot. ``start()`` opens the session and threads, ``close()`` ends them."""
 
     def __init__(self, cfg: SimConfig, zenoh_cfg: ZenohConfig, camera: CameraSource | None | str = "auto",
-                 model=None):
+                 model=None, scene: str | os.PathLike | None = None):
         """``camera``: "auto" (rendered in a child process), "thread" (in this process), a
-        :class:`CameraSource` of your own, or None (no camera)."""
+        :class:`CameraSource` of your own, or None (no camera). ``scene``: a synthetic scene
+        folder whose live placement the robot stands in (default: ``$HRT1_SIM_SCENE``)."""
+        scene = scene if scene is not None else (os.environ.get(SCENE_ENV) or None)
+        self.scene = SceneSetup.load(scene) if scene else None
+        if self.scene is not None:  # the scene decides where the robot and the objects are
+            cfg = dataclasses.replace(cfg, base_start=self.scene.base_start, task=self.scene.plan.task,
+                                      table_height=float(self.scene.plan.table.height))
+            self.world = self.scene.world()
+        else:
+            self.world = SimWorld.from_task(cfg.task, cfg.scene_seed, cfg.table_height)
         self.cfg = cfg
         self.zenoh_cfg = zenoh_cfg
         self.keys = KeySpace(cfg.prefix)
-        self.world = SimWorld.from_task(cfg.task, cfg.scene_seed, cfg.table_height)
         self.robot = SimFetch(cfg, model, self.world)
+        if self.scene is not None:
+            for name, v in self.scene.joints.items():
+                self.robot.q[self.robot._col[name]] = v
+        self._head_target: np.ndarray | None = None  # (pan, tilt) being moved to
+        self._head_cols = [self.robot._col[n] for n in HEAD_JOINTS]
+        self._head_vmax = np.array([self.robot.limits.velocity[n] for n in HEAD_JOINTS])
         self._own_camera = camera in ("auto", "thread")
         if cfg.camera_fps <= 0 and camera in ("auto", "thread"):
             camera = None
+        elif self.scene is not None and camera == "auto":
+            camera = SceneCameraWorker(self.scene.plan)
+        elif self.scene is not None and camera == "thread":
+            camera = SceneCamera(self.scene.plan)
         elif camera == "auto":  # rendered in a child process: the robot's GIL stays free
             from .camera_worker import CameraWorker
 
@@ -113,9 +150,10 @@ class SimRobotNode:
             self._threads.append(threading.Thread(target=self._camera_loop, name="sim-camera", daemon=True))
         for t in self._threads:
             t.start()
-        log.info("simulated Fetch on prefix %r (listen %s, connect %s), task %s, camera %s",
+        log.info("simulated Fetch on prefix %r (listen %s, connect %s), task %s, camera %s%s",
                  self.cfg.prefix, list(self.zenoh_cfg.listen), list(self.zenoh_cfg.connect), self.cfg.task,
-                 f"{self.cfg.camera_fps:g} fps" if len(self._threads) > 1 else "off")
+                 f"{self.cfg.camera_fps:g} fps" if len(self._threads) > 1 else "off",
+                 f", in the live placement of scene {self.scene.root}" if self.scene is not None else "")
         return self
 
     def close(self) -> None:
@@ -177,6 +215,43 @@ class SimRobotNode:
             r.on_gripper(msg.position, mono)
         elif name == "joint_trajectory":
             r.on_trajectory(TrajectoryPlan.from_msg(msg), mono, wall)
+        elif name == "head_command":
+            self._on_head(msg, mono)
+
+    def _on_head(self, msg, now: float) -> None:
+        """A head JointTrajectory: go to its last point (joints not named keep their position)."""
+        r = self.robot
+        if r.estop or not r.heartbeat_ok(now):
+            r.counters["head_refused"] += 1
+            log.warning("head command refused: %s", "e-stop latched" if r.estop else "no live heartbeat")
+            return
+        unknown = [n for n in msg.joint_names if n not in HEAD_JOINTS]
+        if unknown or len(msg.t) == 0 or not np.all(np.isfinite(msg.positions)):
+            r.counters["head_refused"] += 1
+            log.warning("head command refused: %s", f"unknown joints {unknown} (head joints: {HEAD_JOINTS})"
+                        if unknown else "no points or non-finite positions")
+            return
+        target = np.array([r.q[c] for c in self._head_cols])
+        for j, n in enumerate(msg.joint_names):
+            k = HEAD_JOINTS.index(n)
+            target[k] = np.clip(float(msg.positions[-1][j]), r.limits.lower[n], r.limits.upper[n])
+        self._head_target = target
+        r.counters["head_commands"] += 1
+
+    def _step_head(self, dt: float, now: float) -> None:
+        r = self.robot
+        if self._head_target is None:
+            return
+        if r.estop or not r.heartbeat_ok(now):  # stops where it is, like everything else
+            self._head_target = None
+            return
+        q = np.array([r.q[c] for c in self._head_cols])
+        step = np.clip(self._head_target - q, -self._head_vmax * dt, self._head_vmax * dt)
+        for c, v, sv in zip(self._head_cols, q + step, step):
+            r.q[c] = v
+            r.qd[c] = sv / dt if dt > 0 else 0.0
+        if np.all(np.abs(self._head_target - (q + step)) < 1e-6):
+            self._head_target = None
 
     def _on_stats_query(self, query) -> None:
         with self._lock:
@@ -209,6 +284,7 @@ class SimRobotNode:
                             break
                         self._apply(name, msg, mono, wall)
                     self.robot.step(now)
+                    self._step_head(dt, now)
                     events = self.robot.drain_events()
                     if k % every_state == 0:
                         self._publish_state()
@@ -323,3 +399,162 @@ class SimRobotNode:
                 self._stop.wait(sleep)
             else:
                 t_next = time.monotonic()
+
+
+# ---------------------------------------------------------------------------- a synthetic scene's live placement
+
+@dataclasses.dataclass
+class SceneSetup:
+    """The live placement of a synthetic scene, rebuilt from its seed and checked against its
+    ``truth/truth.json`` (the generator is deterministic: the same task, seed and frame counts
+    give the same scene; a mismatch is refused rather than simulated wrongly)."""
+
+    root: str
+    plan: object  # pipeline.synth.generate.ScenePlan
+    base_start: tuple[float, float, float]  # (x, y, θ) of the live base in the scene's world (= odom)
+    joints: dict[str, float]  # torso and head as when the live frames were taken
+
+    @classmethod
+    def load(cls, scene: str | os.PathLike) -> SceneSetup:
+        from pathlib import Path
+
+        from pipeline.synth import SynthConfig
+        from pipeline.synth.generate import plan_scene
+
+        root = Path(scene)
+        truth = root / "truth" / "truth.json"
+        if not truth.is_file():
+            raise BridgeError(f"sim scene {root}: no truth/truth.json (give the folder `hrt1 synth` wrote)")
+        info = json.loads(truth.read_text())
+        frames = info["num_frames"]
+        plan = plan_scene(info["task"], int(info["seed"]),
+                          SynthConfig(frames=int(frames["demo"]), live_frames=int(frames["live"])))
+        live = info["robot"]["live"]
+        if np.abs(plan.robot["live"]["T_wb"] - np.asarray(live["T_wb"])).max() > 1e-6:
+            raise BridgeError(f"sim scene {root}: rebuilding {info['task']} seed {info['seed']} does not give "
+                              "the live placement in its truth.json (another generator version?)")
+        T = np.asarray(live["T_wb"], float)
+        base = (float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 0], T[0, 0])))
+        joints = {"torso_lift_joint": float(live["torso"]), "head_pan_joint": float(live["head_pan"]),
+                  "head_tilt_joint": float(live["head_tilt"])}
+        return cls(str(root), plan, base, joints)
+
+    def world(self) -> SimWorld:
+        from .scene import SimObject, Table
+
+        plan = self.plan
+        t = plan.table
+        objects = {o.name: SimObject(o.name, o, np.asarray(plan.T_wo_live[k], float).copy(), graspable=(k == 0))
+                   for k, o in enumerate(plan.objects)}
+        w = SimWorld(plan.task, int(plan.seed), Table(centre_xy=tuple(t.centre_xy), half_xy=(t.hx, t.hy),
+                                                      height=t.height, thickness=t.thickness),
+                     objects, plan.inst.goal)
+        w.T_w_o2_initial = objects[plan.objects[-1].name].T_wo.copy()
+        return w
+
+
+class SceneCamera:
+    """The head camera in a synthetic scene: the scene's renderer (materials, depth noise) with the
+    objects where the simulation has them. The static render is redone only when the camera or an
+    object moved; each frame gets its own noise. 640 x 480 (the scene's camera)."""
+
+    def __init__(self, plan):
+        from pipeline.synth import camera as cam
+
+        self.plan = plan
+        self.K = np.asarray(plan.K, float)
+        self.width, self.height = cam.WIDTH, cam.HEIGHT
+        self._key: bytes | None = None
+        self._renderer = None
+        self._i = 0
+
+    def render(self, T_wc: np.ndarray, object_poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        from pipeline.synth.generate import SceneRenderer
+
+        plan = self.plan
+        names = plan.object_names
+        poses = [np.asarray(object_poses.get(n, plan.T_wo_live[k]), float) for k, n in enumerate(names)]
+        key = np.round(np.concatenate([np.asarray(T_wc, float).ravel()] + [p.ravel() for p in poses]), 5).tobytes()
+        if key != self._key:
+            prims = [p for p in plan.prims_live if p.owner not in names]
+            for o, T in zip(plan.objects, poses):
+                prims += o.primitives(T, dynamic=False)
+            live = dict(plan.robot["live"], T_wc=np.asarray(T_wc, float))
+            view = dataclasses.replace(plan, robot={**plan.robot, "live": live}, prims_live=prims,
+                                       T_wo_live=np.stack(poses))
+            self._renderer, self._key = SceneRenderer(view), key
+        fr = self._renderer.live_frame(self._i)
+        self._i += 1
+        return fr.rgb, fr.depth_mm
+
+
+def _scene_camera_child(conn, plan, shm_name: str) -> None:
+    from multiprocessing import shared_memory
+
+    cam = SceneCamera(plan)
+    shm = shared_memory.SharedMemory(name=shm_name)
+    rgb = np.ndarray((cam.height, cam.width, 3), np.uint8, shm.buf, 0)
+    depth = np.ndarray((cam.height, cam.width), np.uint16, shm.buf, rgb.nbytes)
+    try:
+        conn.send(("ready", cam.K))
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                break
+            rgb[...], depth[...] = cam.render(*msg)
+            conn.send("done")
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        del rgb, depth
+        shm.close()
+
+
+class SceneCameraWorker:
+    """:class:`SceneCamera` in a spawned child process (as :class:`.camera_worker.CameraWorker`
+    does for the task scene): ray casting never holds the robot's GIL."""
+
+    def __init__(self, plan, start_timeout: float = 60.0):
+        from multiprocessing import shared_memory
+
+        from pipeline.synth import camera as cam
+
+        self.width, self.height = cam.WIDTH, cam.HEIGHT
+        self._shm = shared_memory.SharedMemory(create=True, size=self.width * self.height * 5)
+        self._rgb = np.ndarray((self.height, self.width, 3), np.uint8, self._shm.buf, 0)
+        self._depth = np.ndarray((self.height, self.width), np.uint16, self._shm.buf, self._rgb.nbytes)
+        ctx = mp.get_context("spawn")  # never fork a process that runs zenoh threads
+        self._conn, child = ctx.Pipe()
+        # the plan travels pickled (~15 MB, milliseconds): rebuilding it in the child would take seconds
+        self._proc = ctx.Process(target=_scene_camera_child, args=(child, plan, self._shm.name), daemon=True,
+                                 name="sim-scene-camera")
+        self._proc.start()
+        if not self._conn.poll(start_timeout):
+            self.close()
+            raise BridgeError(f"the scene camera worker did not start within {start_timeout:.0f} s")
+        _tag, K = self._conn.recv()
+        self.K = np.asarray(K)
+
+    def render(self, T_wc: np.ndarray, object_poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        self._conn.send((np.asarray(T_wc), object_poses))
+        if not self._conn.poll(10.0) or self._conn.recv() != "done":
+            raise BridgeError("the scene camera worker did not answer within 10 s")
+        return self._rgb.copy(), self._depth.copy()
+
+    def close(self) -> None:
+        try:
+            if self._proc.is_alive():
+                self._conn.send(None)
+                self._proc.join(timeout=2.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(timeout=2.0)
+        except (OSError, ValueError, BrokenPipeError):
+            pass
+        finally:
+            self._rgb = self._depth = None
+            try:
+                self._shm.close()
+                self._shm.unlink()
+            except (FileNotFoundError, BufferError):
+                pass
