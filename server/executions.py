@@ -6,6 +6,16 @@ demo + live frames -> alignment per object (jobs) -> the operator's approvals ->
 sent to a robot unless every object pose of the execution was approved and the Stage II plan
 passed its checks; ``execute`` is idempotent (one click, one run).
 
+The execution (as the e2e harness's, :func:`pipeline.planning.segments.gripper_pieces`): the
+gripper never closes or opens while the arm moves. The plan is cut at the waypoints where the
+gripper state changes; each piece is timed rest-to-rest by TOPP-RA on the planner's path
+parameter (``s_waypoints`` of the plan) and sent as its own plan (consecutive ids, each checked by
+the robot); the arm comes to rest at the grasp waypoint, the gripper closes and the arm waits for
+it (at least ``GRIPPER_DWELL``), then the next piece; the same at the release. The record names
+every piece, the gripper's switches with what the robot reports holding after each (the
+simulated Fetch's ``attached``), the executed samples of all pieces one after the other, and
+one tracking error over them.
+
 The second look (closed loop, the default of ``optimize_trajectory``; the paper ran open loop
 here, so the drift of the drive went into the arm's trajectory): with the base at its Stage I
 pose the head is pointed at where the first look put the objects (moved by the odometry's
@@ -30,7 +40,6 @@ import logging
 import math
 import threading
 import time
-import types
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +51,8 @@ from .store import Store, new_id
 log = logging.getLogger(__name__)
 
 LOOK_FRAMES = 5  # N live frames of a look (the paper's N = 5)
+GRIPPER_DWELL = 1.0  # [s] at least this long the arm rests while the gripper closes / opens (its travel)
+OPEN_GAP = 0.1  # [m] finger gap of the open gripper
 FINAL_PLAN = ("succeeded", "aborted", "refused")
 
 
@@ -668,98 +679,246 @@ class Executions:
             if st.estop:
                 raise ExecutionError("the robot's e-stop is latched: clear it first; nothing was sent")
             data = json.loads((self.dir(ex_id) / tr["plan"]).read_text())
-            plan = self._plan_from_now(robot, data)
-            doc["run"] = {"status": "executing", "plan_id": plan.plan_id, "checksum": plan.checksum,
-                          "started": time.time(), "duration_s": plan.duration}
+            steps = self._steps_from_now(robot, data)
+            plans = [st["plan"] for st in steps if st["kind"] == "move"]
+            if not plans:
+                raise ExecutionError("the plan does not move the arm: nothing was sent", 422)
+            duration = sum(p.duration for p in plans) + sum(st["dwell"] for st in steps if st["kind"] == "gripper")
+            doc["run"] = {"status": "executing", "plan_id": plans[0].plan_id, "checksum": plans[0].checksum,
+                          "plan_ids": [p.plan_id for p in plans], "pieces": [_describe(st) for st in steps],
+                          "started": time.time(), "duration_s": duration}
             doc["status"] = "executing"
-            self._save(doc, "execute", "started", {"plan_id": plan.plan_id, "duration_s": plan.duration})
-        threading.Thread(target=self._run, args=(ex_id, plan, data), daemon=True).start()
+            self._save(doc, "execute", "started", {"plan_id": plans[0].plan_id, "plan_ids": doc["run"]["plan_ids"],
+                                                   "duration_s": duration})
+        threading.Thread(target=self._run, args=(ex_id, steps, float(data.get("torso_lift", 0.0))),
+                         daemon=True).start()
         return self.get(ex_id), True
 
     @staticmethod
-    def _plan_from_now(robot, data: dict):
-        """The Stage II plan, preceded by a rest-to-rest move from the arm's current joints to its
-        first waypoint (the standoff pose), timed at most 2/3 of each joint's velocity limit."""
+    def _steps_from_now(robot, data: dict) -> list[dict]:
+        """The Stage II plan as the robot runs it (pipeline.planning.segments, as the e2e harness
+        does): the gripper set to the first waypoint's state at rest, a rest-to-rest move from the
+        arm's current joints to the first waypoint (the standoff pose), then the plan cut at the
+        waypoints where the gripper state changes; each move timed rest-to-rest by TOPP-RA on the
+        planner's path parameter, and after a move that ends on a switch the arm rests while the
+        gripper closes or opens (``GRIPPER_DWELL``). Steps: ``{"kind": "gripper", "closed",
+        "waypoint", "dwell"}`` or ``{"kind": "move", "plan", "rows"}``; the plans get this
+        console's consecutive ids here, so the record names them all before anything moves."""
+        from pipeline.errors import NoSolutionFound
+        from pipeline.planning import time_parameterize
+        from pipeline.planning.config import TimingConfig
+        from pipeline.planning.segments import gripper_pieces
+
         names = tuple(data["joint_names"])
-        t = np.asarray(data["timed"]["t"], float)
-        q = np.asarray(data["timed"]["q"], float)
-        qd = np.asarray(data["timed"]["qd"], float)
+        Q = np.asarray(data["q_waypoints"], float)
+        closed = np.asarray(data.get("gripper_closed") or [False] * len(Q), bool)
+        # the planner's path parameter [0, cumsum(Stage II dt)]; a plan written before it was kept
+        # falls back on the planner's own waypoint times (monotone in that parameter)
+        s = data.get("s_waypoints") or data["timed"].get("waypoint_times")
         obs = robot.get_observation()
         q_now = np.array([obs.joints[n] for n in names])
         vlim = np.array([robot.model.velocity_limit[n] for n in names]) if hasattr(robot.model, "velocity_limit") \
             else np.array(robot.model.arm_velocity_limit)
-        lead = float(np.max(1.5 * np.abs(q[0] - q_now) / (0.66 * vlim))) + 0.3
-        t_all = np.concatenate([[0.0], t - t[0] + lead])
-        q_all = np.vstack([q_now, q])
-        qd_all = np.vstack([np.zeros(len(names)), qd])
-        data["timed"]["waypoint_times"] = [w - t[0] + lead for w in data["timed"].get("waypoint_times", [])]
-        return robot.new_plan(t_all, q_all, qd_all, joint_names=names)
+        timing = TimingConfig()  # the planner's (its default PlanConfig)
+        steps: list[dict] = [{"kind": "gripper", "closed": bool(closed[0]), "waypoint": 0, "dwell": 0.0}]
+        for k, piece in enumerate(gripper_pieces(Q, closed, s, q_start=q_now)):
+            if piece.moves:
+                try:
+                    timed = time_parameterize(piece.q, vlim, timing, s_waypoints=piece.s)
+                except NoSolutionFound as exc:
+                    raise ExecutionError(f"timing piece {k + 1} of the plan (waypoints {int(piece.rows[0])}.."
+                                         f"{int(piece.rows[-1])}) failed: {exc}; nothing was sent", 409) from None
+                steps.append({"kind": "move", "plan": robot.plan_from_timed(timed, names),
+                              "rows": (int(piece.rows[0]), int(piece.rows[-1]))})
+            if piece.gripper_after is not None:
+                steps.append({"kind": "gripper", "closed": bool(piece.gripper_after),
+                              "waypoint": int(piece.rows[-1]), "dwell": GRIPPER_DWELL})
+        return steps
 
-    def _gripper_schedule(self, data: dict) -> list[tuple[float, float]]:
-        closed = data.get("gripper_closed") or []
-        wt = data["timed"].get("waypoint_times") or []
-        out, prev = [], None
-        for c, t in zip(closed, wt):
-            if prev is not None and c != prev:
-                out.append((float(t), 0.0 if c else 0.1))
-            prev = c
-        return out
+    @staticmethod
+    def _gripper_at_rest(robot, step: dict, t_start: float) -> tuple[dict, str | None]:
+        """Close or open the gripper with the arm at rest and wait for the fingers: at least
+        ``step["dwell"]`` and until the finger gap stops changing (at most 3 s more). Returns its
+        record (gap reached; the object the robot reports held, when it reports one: the
+        simulated Fetch's status ``attached``) and None, "estop" or "disconnected"."""
+        from robot_bridge.errors import EStopActiveError, RobotNotAnsweringError
 
-    def _run(self, ex_id: str, plan, data: dict) -> None:
-        from robot_bridge.tracking import tracking_error
+        gap = 0.0 if step["closed"] else OPEN_GAP
+        ev = {"waypoint": step["waypoint"], "command": "close" if step["closed"] else "open", "gap_cmd_m": gap,
+              "t_s": round(time.monotonic() - t_start, 3)}
+        try:
+            robot.gripper(gap)
+        except RobotNotAnsweringError:
+            return ev, "disconnected"
+        except EStopActiveError as exc:
+            ev["error"] = str(exc)
+            return ev, "estop"
+        t0 = time.monotonic()
+        last = still = silent = None
+        lost = None
+        while True:
+            now = time.monotonic()
+            st = robot.status()
+            if st.answering:
+                silent = None
+            elif silent is None:
+                silent = now
+            elif now - silent > _SILENCE_S:
+                lost = "disconnected"
+                break
+            if st.estop:
+                lost = "estop"
+                break
+            js = robot.joint_state()
+            g = None if js is None else sum(v for n, v in js.as_dict().items() if "finger" in n)
+            if g is not None and last is not None and abs(g - last) < 1e-5:
+                still = still or now
+            else:
+                still = None
+            last = g if g is not None else last
+            if now - t0 >= step["dwell"] and still is not None and now - still > 0.15:
+                break
+            if now - t0 > step["dwell"] + 3.0:
+                break
+            time.sleep(0.02)
+        st = robot.status()
+        ev.update(gap_m=None if last is None else round(float(last), 5), seconds=round(time.monotonic() - t0, 3))
+        if "attached" in st.values:  # a robot that reports what it holds (the simulated Fetch)
+            ev["attached"] = st.values.get("attached") or ""
+        return ev, lost
+
+    def _run(self, ex_id: str, steps: list[dict], torso: float) -> None:
+        """Run the steps of :meth:`_steps_from_now` one after the other: each move sent as its own
+        plan (checked by the robot as any plan) once the one before it succeeded, the gripper
+        switched between them at rest. Stops at the first move that does not succeed, at an
+        e-stop or when the robot stops answering; records what was executed."""
+        from robot_bridge.errors import EStopActiveError, RobotNotAnsweringError
 
         robot = self.robot.robot
         self.robot.busy = "executing a plan"
         run: dict = {}
+        done: list = []  # (plan, PlanResult, offset [s] of its start from the run's start)
+        grip: list = []
+        t_start = time.monotonic()
         try:
-            h = robot.send_plan(plan)
-            t0 = time.monotonic()
-            deadline = t0 + plan.duration + 10.0
-            lost = None
-            for t_switch, gap in self._gripper_schedule(data):
-                lost = _follow(robot, h, deadline, until=t0 + t_switch)
-                if lost is not None:
-                    break
+            state, reason = "succeeded", ""
+            for k, st in enumerate(steps):
+                if st["kind"] == "gripper":
+                    ev, lost = self._gripper_at_rest(robot, st, t_start)
+                    grip.append(ev)
+                    if lost == "disconnected":
+                        raise RobotDisconnected(self._lost_text(f"the gripper {ev['command']}d at waypoint "
+                                                                f"{st['waypoint']}", done))
+                    if lost:
+                        state, reason = "aborted", (f"the e-stop latched while the gripper {ev['command']}d at "
+                                                    f"waypoint {st['waypoint']}; nothing more was sent")
+                        break
+                    continue
+                plan = st["plan"]
                 try:
-                    robot.gripper(gap)
-                except HRT1Error as exc:
-                    log.warning("gripper command not sent: %s", exc)
-            lost = lost or _follow(robot, h, deadline)
-            if lost == "disconnected":
-                st = self.robot.status()
-                raise RobotDisconnected(f"the robot disconnected mid-execution: no status from it for over "
-                                        f"{_SILENCE_S:.0f} s while plan {plan.plan_id} was "
-                                        f"{h.state} at {100 * h.progress:.0f} % ({st['text']}); the robot stops "
-                                        "by itself without the console's heartbeat. The executed trajectory did "
-                                        "not come back; the record and the store are intact")
-            res = h.wait(timeout=max(0.5, deadline - time.monotonic()))
-            run = {"status": "succeeded" if res.ok else "failed", "state": res.state, "reason": res.reason,
-                   "seconds": res.seconds, "finished": time.time()}
-            if res.state in ("no_ack", "timeout"):
-                run["reason"] = (f"{res.reason}. The robot may have disconnected mid-execution "
-                                 f"({self.robot.status()['text']})")
-            ex = res.executed
-            if ex is not None and len(ex.t):
-                from pipeline.demo_store import write_npz_atomic
-
-                write_npz_atomic(self.dir(ex_id) / "executed.npz", t=ex.t, q=ex.q, qd=ex.qd,
-                                 T_be=ex.T_be if ex.T_be is not None else np.zeros((0, 4, 4)),
-                                 joint_names=np.array(ex.joint_names))
-                m = tracking_error(plan, ex, robot.model, torso=float(data.get("torso_lift", 0.0)))
-                run["tracking"] = {k: (float(v) if isinstance(v, (int, float, np.floating)) and math.isfinite(v)
-                                       else None) for k, v in m.to_dict().items()}
-                run["executed"] = "executed.npz"
-                run["samples"] = int(len(ex.t))
+                    h = robot.send_plan(plan)
+                except RobotNotAnsweringError:
+                    raise RobotDisconnected(self._lost_text(f"plan {plan.plan_id} was to be sent", done)) from None
+                except EStopActiveError as exc:
+                    state, reason = "aborted", f"{exc}; plan {plan.plan_id} and the rest were not sent"
+                    break
+                offset = time.monotonic() - t_start
+                deadline = time.monotonic() + plan.duration + 10.0
+                lost = _follow(robot, h, deadline)
+                if lost == "disconnected":
+                    raise RobotDisconnected(self._lost_text(f"plan {plan.plan_id} was {h.state} at "
+                                                            f"{100 * h.progress:.0f} %", done))
+                res = h.wait(timeout=max(0.5, deadline - time.monotonic()))
+                done.append((plan, res, offset))
+                if not res.ok:
+                    state, reason = res.state, f"plan {plan.plan_id} (piece {len(done)}): {res.reason}"
+                    if res.state in ("no_ack", "timeout"):
+                        reason += f". The robot may have disconnected mid-execution ({self.robot.status()['text']})"
+                    break
+            run = {"status": "succeeded" if state == "succeeded" else "failed", "state": state, "reason": reason,
+                   "seconds": time.monotonic() - t_start, "finished": time.time(),
+                   "pieces_done": len(done)}
         except RobotDisconnected as exc:
-            run = {"status": "failed", "state": "robot_disconnected", "reason": str(exc), "finished": time.time()}
+            run = {"status": "failed", "state": "robot_disconnected", "reason": str(exc), "finished": time.time(),
+                   "pieces_done": len(done)}
         except Exception as exc:  # noqa: BLE001 - recorded and shown
-            run = {"status": "failed", "reason": f"{type(exc).__name__}: {exc}", "finished": time.time()}
+            log.exception("execution %s failed", ex_id)
+            run = {"status": "failed", "reason": f"{type(exc).__name__}: {exc}", "finished": time.time(),
+                   "pieces_done": len(done)}
         finally:
             self.robot.busy = ""
+        run["gripper"] = grip
+        closes = [e for e in grip if e["command"] == "close" and "attached" in e]
+        if closes:  # what the robot reported holding once the gripper had closed
+            run["held"] = closes[0]["attached"]
+        try:
+            self._record_executed(ex_id, run, done, robot, torso)
+        except Exception as exc:  # noqa: BLE001 - the run's outcome is recorded all the same
+            log.exception("recording the executed trajectory of %s failed", ex_id)
+            run["executed_error"] = f"{type(exc).__name__}: {exc}"
         with self._lock(ex_id):
             doc = self.get(ex_id)
             doc["run"].update(run)
             doc["status"] = "done" if run["status"] == "succeeded" else "execution_failed"
             if run["status"] != "succeeded":
                 doc["error"] = f"execution {run.get('state', 'failed')}: {run.get('reason', '')}"
-            self._save(doc, "execute", run["status"], {k: v for k, v in run.items() if k != "status"})
+            self._save(doc, "execute", run["status"], {k: v for k, v in run.items() if k not in ("status", "gripper")})
+
+    def _lost_text(self, where: str, done: list) -> str:
+        st = self.robot.status()
+        back = (f"the executed trajectory of the {len(done)} piece(s) that finished came back, the rest did not"
+                if done else "the executed trajectory did not come back")
+        return (f"the robot disconnected mid-execution: no status from it for over {_SILENCE_S:.0f} s while {where} "
+                f"({st['text']}); the robot stops by itself without the console's heartbeat. {back}; the record "
+                "and the store are intact")
+
+    def _record_executed(self, ex_id: str, run: dict, done: list, robot, torso: float) -> None:
+        """executed.npz: the pieces' executed samples one after the other (``t`` from the run's
+        start: each piece's own time plus when it was sent; ``piece`` the piece of each sample),
+        the tracking error over all of them against their plans; and, on a simulated robot, where
+        its objects ended (its own poses of them, in odom: for the record only)."""
+        from pipeline.demo_store import write_npz_atomic
+        from robot_bridge.tracking import tracking_error
+
+        sim_objects = getattr(robot, "sim_objects", None)
+        objs = sim_objects() if callable(sim_objects) else {}
+        if objs:
+            run["sim_objects_end"] = {n: [round(float(v), 4) for v in np.asarray(T)[:3, 3]] for n, T in objs.items()}
+        parts = [(p, r.executed, off) for p, r, off in done if r.executed is not None and len(r.executed.t)]
+        if not parts:
+            return
+        ex0 = parts[0][1]
+        T_be = [ex.T_be for _, ex, _ in parts]
+        write_npz_atomic(self.dir(ex_id) / "executed.npz",
+                         t=np.concatenate([ex.t + off for _, ex, off in parts]),
+                         q=np.concatenate([ex.q for _, ex, _ in parts]),
+                         qd=np.concatenate([ex.qd for _, ex, _ in parts]),
+                         T_be=np.concatenate(T_be) if all(T is not None for T in T_be) else np.zeros((0, 4, 4)),
+                         joint_names=np.array(ex0.joint_names),
+                         piece=np.concatenate([np.full(len(ex.t), k, np.int64) for k, (_, ex, _) in enumerate(parts)]),
+                         plan_ids=np.array([p.plan_id for p, _, _ in parts]))
+        ms = [tracking_error(p, ex, robot.model, torso=torso) for p, ex, _ in parts]
+        run["tracking"] = {k: (float(v) if isinstance(v, (int, float, np.floating)) and math.isfinite(v) else None)
+                           for k, v in _combine_tracking(ms).items()}
+        run["executed"] = "executed.npz"
+        run["samples"] = int(sum(len(ex.t) for _, ex, _ in parts))
+
+
+def _combine_tracking(ms: list) -> dict:
+    """One tracking error over consecutive pieces from each piece's (exact: RMSE over all samples)."""
+    n = np.array([m.n for m in ms], float)
+    w = n / n.sum()
+    return {"e_trans": float(np.sqrt(np.sum(w * np.array([m.e_trans for m in ms]) ** 2))),
+            "e_rot": float(np.sqrt(np.sum(w * np.array([m.e_rot for m in ms]) ** 2))),
+            "max_trans": float(max(m.max_trans for m in ms)), "max_rot": float(max(m.max_rot for m in ms)),
+            "frac_within": float(np.sum(w * np.array([m.frac_within for m in ms]))), "n": int(n.sum())}
+
+
+def _describe(step: dict) -> dict:
+    """A step of the execution for the record (no plan objects in JSON)."""
+    if step["kind"] == "gripper":
+        return {"kind": "gripper", "command": "close" if step["closed"] else "open", "waypoint": step["waypoint"],
+                "dwell_s": step["dwell"]}
+    p = step["plan"]
+    return {"kind": "move", "plan_id": p.plan_id, "checksum": p.checksum, "duration_s": p.duration,
+            "waypoints": list(step["rows"])}

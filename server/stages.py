@@ -267,33 +267,25 @@ def run_align(ctx: JobContext) -> dict:
 
 # ----------------------------------------------------------------------------- reference + planning
 
-def blend_weights(n: int, grasp: int | None, release: int | None) -> np.ndarray:
-    """Weight of the secondary object's ΔT per demo frame: 0 until the grasp, a Gaussian CDF ramp
-    between grasp and release (σ = span / 4), 1 after the release (the dual-object blend)."""
-    from math import erf, sqrt
+def live_trajectory(tr: dict, T_bc_live: np.ndarray, deltas: dict, primary: str, secondary: str | None = None):
+    """The live reference of the console: :func:`pipeline.align.transfer.transfer_live` (the one
+    ``hrt1 transfer-live`` and the e2e benchmark use), from the grasp frame on, with the Gaussian
+    SLERP blend of the two objects' ΔT when there is a secondary object. ``tr``: the demo's
+    transfer (:func:`pipeline.grasp.read_transfer`), ``deltas``: object -> ΔT (the approved
+    poses). Returns its :class:`~pipeline.align.transfer.LiveTrajectory` (``T_be``, ``frames``
+    the demo frame per row, ``grasp_index``, ``release_index``, ``weights`` α of the primary)."""
+    from pipeline.align.transfer import TransferLiveConfig, transfer_live
+    from pipeline.align.types import RelativePose
 
-    if grasp is None or release is None or release <= grasp:
-        return np.zeros(n)
-    mid, sigma = 0.5 * (grasp + release), (release - grasp) / 4.0
-    i = np.arange(n, dtype=float)
-    w = np.array([0.5 * (1 + erf((x - mid) / (sigma * sqrt(2)))) for x in i])
-    w[: grasp + 1] = 0.0
-    w[release:] = 1.0
-    return w
-
-
-def live_reference(T_ce_demo: np.ndarray, ok: np.ndarray, T_bc_live: np.ndarray, dT_primary: np.ndarray,
-                   dT_secondary: np.ndarray | None, grasp: int | None, release: int | None):
-    """(T_be (T, 4, 4) in the live base frame, demo frame index per row)."""
-    from pipeline.geometry import slerp_T
-
-    idx = np.flatnonzero(ok)
-    w = blend_weights(len(T_ce_demo), grasp, release) if dT_secondary is not None else np.zeros(len(T_ce_demo))
-    T = []
-    for i in idx:
-        dT = dT_primary if w[i] <= 0 else (dT_secondary if w[i] >= 1 else slerp_T(dT_primary, dT_secondary, w[i]))
-        T.append(T_bc_live @ dT @ T_ce_demo[i])
-    return np.asarray(T), idx
+    g = int(tr["grasp_frame"]) if int(tr["grasp_frame"]) >= 0 else None
+    r = int(tr["release_frame"]) if int(tr["release_frame"]) >= 0 else None
+    # the operator approved these poses: scores and flags were checked before (the execution's record)
+    poses = {n: RelativePose(np.asarray(deltas[n], float), 1.0, False, {}, 0.0, "approved")
+             for n in (primary, secondary) if n}
+    ok = np.asarray(tr["ok"]).astype(bool)
+    width = np.asarray(tr["width"], float) if "width" in tr else np.zeros(len(ok))
+    return transfer_live(poses, tr["T_ce"], width, ok, T_bc_live, g, r, primary, secondary or None,
+                         TransferLiveConfig(start="grasp" if g is not None else "first"))
 
 
 def live_points_b(live_root: Path, stride: int = 6, voxel: float = 0.02, exclude: tuple[str, ...] = ()) -> np.ndarray:
@@ -366,6 +358,9 @@ def _write_plan(path: Path, plan) -> dict:
     from pipeline.demo_store import write_json_atomic
 
     data = plan.to_json()
+    # the waypoints' path parameter as the planner timed them (Plan.to_json does not keep Stage
+    # II's Δt): the console times each rest-to-rest piece of the execution on it
+    data["s_waypoints"] = np.concatenate([[0.0], np.cumsum(np.asarray(plan.stage2.dt, float))]).tolist()
     write_json_atomic(path, data)
     return data
 
@@ -384,33 +379,39 @@ def build_reference(ctx: JobContext, live_key: str, out_name: str) -> dict:
     deltas = {k: np.asarray(v, float) for k, v in inp["deltas"].items()}
     primary = inp["primary"]
     secondary = inp.get("secondary")
-    g = int(tr["grasp_frame"]) if int(tr["grasp_frame"]) >= 0 else None
-    r = int(tr["release_frame"]) if int(tr["release_frame"]) >= 0 else None
-    T_be, idx = live_reference(tr["T_ce"], tr["ok"].astype(bool), live.T_bc(0), deltas[primary],
-                               deltas.get(secondary) if secondary else None, g, r)
+    traj = live_trajectory(tr, live.T_bc(0), deltas, primary, secondary if secondary in deltas else None)
+    T_be, idx = traj.T_be, np.asarray(traj.frames)
     if len(T_be) < 2:
         raise InputError("the transfer has fewer than 2 usable gripper poses; rerun transfer")
     points = live_points_b(ctx.demo_path(live_key), exclude=(primary,)) if ctx.params.get("collision", True) \
         else np.zeros((0, 3))
-    gi = int(np.searchsorted(idx, g)) if g is not None else None
-    ri = int(np.searchsorted(idx, r)) if r is not None else None
-    gi = None if gi is not None and gi >= len(idx) else gi
-    ri = None if ri is not None and ri >= len(idx) else ri
+    gi = traj.grasp_index if int(tr["grasp_frame"]) >= 0 else None
+    ri = traj.release_index
+    warnings = []
+    r = int(tr["release_frame"])
+    if ri is not None and 0 <= r and int(idx[ri]) < r - 1:  # the transfer failed on the frames before the release
+        warnings.append(f"the gripper opens at demo frame {int(idx[ri])}, {r - int(idx[ri])} frames before the "
+                        f"demo's release (frame {r}): the transfer failed on frames {int(idx[ri]) + 1}.."
+                        f"{int(idx[ri + 1]) - 1 if ri + 1 < len(idx) else len(tr['ok']) - 1}, so the object is let "
+                        "go where the hand was then; rerun the transfer (another hand source) before executing")
     torso = float(inp.get("torso", 0.0))
     write_npz_atomic(ctx.execution_dir() / out_name, T_be=T_be, demo_index=idx, points_b=points,
                      torso_lift=np.float64(torso), grasp_index=np.int64(-1 if gi is None else gi),
-                     release_index=np.int64(-1 if ri is None else ri))
+                     release_index=np.int64(-1 if ri is None else ri), blend_weight=traj.weights)
     return {"T_be": T_be, "demo_index": idx, "points_b": points, "torso_lift": torso,
-            "grasp_index": -1 if gi is None else gi, "release_index": -1 if ri is None else ri}
+            "grasp_index": -1 if gi is None else gi, "release_index": -1 if ri is None else ri, "warnings": warnings}
 
 
-def _request(T_be, points, q_start, torso: float, gi: int, ri: int):
+def _request(T_be, points, q_start, torso: float, gi: int, ri: int, frames=None):
+    """The planner's request; ``frames`` the demo frame of each reference row (a reference from
+    the grasp on skips the frames whose transfer failed: Stage II's Δt follows the frame time)."""
     from pipeline.planning import PlanRequest, planning_robot
 
     robot = planning_robot(round(torso, 6))
     return PlanRequest.build(T_be, points_b=points if points is not None and len(points) else None,
                              q_start=q_start, torso_lift=torso, grasp_index=None if gi < 0 else gi,
-                             release_index=None if ri < 0 else ri, lower=robot.lower, upper=robot.upper)
+                             release_index=None if ri < 0 else ri, lower=robot.lower, upper=robot.upper,
+                             frames=None if frames is None else np.asarray(frames, np.int64))
 
 
 def run_plan_base(ctx: JobContext) -> dict:
@@ -424,14 +425,15 @@ def run_plan_base(ctx: JobContext) -> dict:
     T_be, torso = ref["T_be"], ref["torso_lift"]
     q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
     ctx.progress(0.2, f"Stage I: base pose with {len(T_be)} waypoints")
-    req = _request(T_be, ref["points_b"], q_start, torso, ref["grasp_index"], ref["release_index"])
+    req = _request(T_be, ref["points_b"], q_start, torso, ref["grasp_index"], ref["release_index"],
+                   ref["demo_index"])
     t0 = time.perf_counter()
     res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=False)
     data = _write_plan(exdir / "plan_stage1.json", res)
     ctx.progress(1.0, "base optimized")
     return {"base": data["base"], "plan": "plan_stage1.json", "seconds": time.perf_counter() - t0,
             "waypoints": len(T_be), "metrics": data["metrics"], "solver": data["solver"],
-            "points": len(ref["points_b"])}
+            "points": len(ref["points_b"]), "warnings": ref["warnings"]}
 
 
 def run_plan_joints(ctx: JobContext) -> dict:
@@ -452,6 +454,7 @@ def run_plan_joints(ctx: JobContext) -> dict:
         ref = build_reference(ctx, "live", "reference_look2.npz")
         T_be, P = ref["T_be"], ref["points_b"]
         gi, ri = ref["grasp_index"], ref["release_index"]
+        warnings = ref["warnings"]
     else:
         if inp.get("T_new_old") is None:
             raise InputError("plan_joints: open loop needs input 'T_new_old' (the odometry's base motion)")
@@ -462,9 +465,10 @@ def run_plan_joints(ctx: JobContext) -> dict:
         P = ref["points_b"]
         P = P @ T_nb[:3, :3].T + T_nb[:3, 3] if len(P) else P
         gi, ri = int(ref["grasp_index"]), int(ref["release_index"])
+        warnings = []
     torso = float(inp.get("torso", float(ref["torso_lift"])))
     q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
-    req = _request(T_be, P, q_start, torso, gi, ri)
+    req = _request(T_be, P, q_start, torso, gi, ri, ref.get("demo_index"))
     ctx.progress(0.2, f"Stage II: joint trajectory over {len(T_be)} waypoints ({'closed' if closed else 'open'} loop)")
     t0 = time.perf_counter()
     res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=True)
@@ -475,7 +479,7 @@ def run_plan_joints(ctx: JobContext) -> dict:
               "collision_ok": s["min_clearance_m"] is None or s["min_clearance_m"] > -1e-3}
     return {"plan": "plan_stage2.json", "seconds": time.perf_counter() - t0, "metrics": data["metrics"],
             "solver": s, "duration_s": data["timed"]["t"][-1], "checks": checks, "closed_loop": closed,
-            "reference": "reference_look2.npz" if closed else "reference.npz",
+            "reference": "reference_look2.npz" if closed else "reference.npz", "warnings": warnings,
             "passed": bool(checks["limits_ok"] and checks["collision_ok"])}
 
 

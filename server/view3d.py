@@ -245,13 +245,14 @@ class View3D:
         # gripper trajectory and hand, in the live base frame
         exdir = data / "executions" / ex_id
         ref = exdir / "reference.npz"
-        T_be = None
+        T_be = alpha = None
         if ref.is_file():
             with np.load(ref) as z:
                 T_be = z["T_be"]
                 demo_index = z["demo_index"]
+                alpha = z["blend_weight"] if "blend_weight" in z.files else None
         elif all(o.get("delta_T") is not None for o in doc["objects"].values()):
-            T_be, demo_index = self._preview_reference(doc, demo_root, T_bc)
+            T_be, demo_index, alpha = self._preview_reference(doc, demo_root, T_bc)
         if T_be is not None and len(T_be):
             pts = T_be[:, :3, 3].astype(np.float32)
             seg = np.stack([pts[:-1], pts[1:]], axis=1)
@@ -261,7 +262,7 @@ class View3D:
             wxyz = np.array([_wxyz(T[:3, :3]) for T in T_be[::step]])
             s.scene.add_batched_axes("/gripper/poses", batched_wxyzs=wxyz, batched_positions=pos,
                                      axes_length=0.05, axes_radius=0.003)
-            self._draw_hand(doc, demo_root, T_bc, demo_index)
+            self._draw_hand(doc, demo_root, T_bc, demo_index, alpha)
         # robots
         base = (doc.get("base") or {}).get("base")
         if base is not None:
@@ -322,18 +323,16 @@ class View3D:
     def _preview_reference(self, doc, demo_root: Path, T_bc):
         from pipeline.grasp import read_transfer
 
-        from .stages import live_reference
+        from .stages import live_trajectory
 
         tr = read_transfer(demo_root, doc.get("transfer_key"))
         d = {n: np.asarray(o["delta_T"], float) for n, o in doc["objects"].items()}
-        g, r = int(tr["grasp_frame"]), int(tr["release_frame"])
-        return live_reference(tr["T_ce"], tr["ok"].astype(bool), T_bc, d[doc["primary"]],
-                              d.get(doc.get("secondary")) if doc.get("secondary") else None,
-                              g if g >= 0 else None, r if r >= 0 else None)
+        traj = live_trajectory(tr, T_bc, d, doc["primary"], doc.get("secondary") if doc.get("secondary") in d else None)
+        return traj.T_be, np.asarray(traj.frames), traj.weights
 
-    def _draw_hand(self, doc, demo_root: Path, T_bc, demo_index) -> None:
-        from .stages import blend_weights
-
+    def _draw_hand(self, doc, demo_root: Path, T_bc, demo_index, alpha=None) -> None:
+        """The demo hand moved with the object whose ΔT dominates the reference's blend at each
+        row (``alpha``: the primary's weight per row; None: the primary's ΔT throughout)."""
         data = self.console.config.data
         kp = None
         hands = demo_root / "out" / "hands.npz"
@@ -351,14 +350,14 @@ class View3D:
         if kp is None:
             return
         d = {n: np.asarray(o["delta_T"], float) for n, o in doc["objects"].items()}
-        meta = json.loads((demo_root / "meta.json").read_text()) if (demo_root / "meta.json").is_file() else {}
-        w = blend_weights(len(kp), meta.get("grasp_frame"), meta.get("release_frame"))
         step = max(1, len(demo_index) // 8)
         pts = []
-        for i in demo_index[::step]:
+        for row in range(0, len(demo_index), step):
+            i = int(demo_index[row])
             if i >= len(kp) or not np.all(np.isfinite(kp[i])):
                 continue
-            dT = d[doc["primary"]] if w[i] < 0.5 or not doc.get("secondary") else d[doc["secondary"]]
+            primary = alpha is None or row >= len(alpha) or alpha[row] >= 0.5 or doc.get("secondary") not in d
+            dT = d[doc["primary"]] if primary else d[doc["secondary"]]
             pts.append(_tf(T_bc @ dT, kp[i]))
         if pts:
             P = np.concatenate(pts).astype(np.float32)

@@ -1,10 +1,12 @@
 """The console's execution flow after the base move (httpx against a real uvicorn on loopback,
 job worker processes, the simulated Fetch over zenoh standing in the sample scene's live
-placement, ``HRT1_SIM_SCENE``):
+placement, ``--scene``):
 
 - closed loop by default: optimize base -> move base -> optimize trajectory looks again (head
   pointed, 5 new frames, segmentation, alignment) and plans from the re-aligned poses; the
-  record keeps the second look (folder, scores, drift between odometry and the look);
+  record keeps the second look (folder, scores, drift between odometry and the look); the
+  execution runs in rest-to-rest pieces with the gripper switched at rest between them, and the
+  simulated robot holds the box after the close and ends with it on the plate (its own poses);
 - a flagged second look stops the execution until the operator approves the new poses;
 - open loop on request (``closed_loop: false``), and the robot killed mid-execution: a clear
   error in the record, nothing lost from the store.
@@ -46,9 +48,12 @@ def cl(con):
 
 @pytest.fixture
 def sim(scene, con, monkeypatch):
-    """A fresh simulated Fetch in the scene's live placement (the first look's viewpoint)."""
-    monkeypatch.setenv("HRT1_SIM_SCENE", str(scene))
-    with SimRobotProcess("--camera-fps", "4", "--odom-noise", "0.03", port=PORT, ready_timeout=60) as s:
+    """A fresh simulated Fetch in the scene's live placement (the first look's viewpoint), given
+    by ``--scene`` (``hrt1 sim-robot --scene``, as ``hrt1 demo`` starts it; the environment's
+    HRT1_SIM_SCENE is the other way, tests/test_server_api.py)."""
+    monkeypatch.delenv("HRT1_SIM_SCENE", raising=False)
+    with SimRobotProcess("--camera-fps", "4", "--odom-noise", "0.03", "--scene", str(scene), port=PORT,
+                         ready_timeout=60) as s:
         con.wait_robot(30)
         yield s
 
@@ -91,7 +96,7 @@ def run_to_done(cl, eid) -> dict:
     return x
 
 
-def test_closed_loop_by_default_records_the_second_look(con, cl, sim):
+def test_closed_loop_by_default_records_the_second_look(con, cl, sim, scene):
     from pipeline.align.score import ScoreConfig
 
     eid = to_base_moved(con, cl)
@@ -127,6 +132,35 @@ def test_closed_loop_by_default_records_the_second_look(con, cl, sim):
         assert s in steps, s
     x = run_to_done(cl, eid)
     assert x["run"]["tracking"]["e_trans"] < 0.01
+    assert_grasped_and_placed(con, scene, x)
+
+
+def assert_grasped_and_placed(con, scene, x) -> None:
+    """The run went in rest-to-rest pieces, the gripper closing / opening between them at rest;
+    the simulated robot held the box after the close, and its own poses of its objects (what it
+    publishes on sim/objects, the ground truth) have the box resting on the plate: the task's goal."""
+    import json
+
+    from pipeline.synth import goal_satisfied
+
+    run = x["run"]
+    assert x["trajectory"]["warnings"] == []  # the transfer holds at every frame from the grasp to the release
+    kinds = [(p["kind"], p.get("command")) for p in run["pieces"]]
+    assert ("gripper", "close") in kinds and ("gripper", "open") in kinds, kinds
+    assert len(run["plan_ids"]) == sum(k == "move" for k, _ in kinds) >= 3 and run["plan_id"] == run["plan_ids"][0]
+    assert run["pieces_done"] == len(run["plan_ids"])
+    close = next(e for e in run["gripper"] if e["command"] == "close")
+    assert close["attached"] == "box" and run["held"] == "box", run["gripper"]
+    opened = [e for e in run["gripper"] if e["command"] == "open" and e["waypoint"] > close["waypoint"]]
+    assert opened and opened[-1]["attached"] == "", run["gripper"]  # released
+    objs = con.console.robot.robot.sim_objects()  # odom = the scene's world frame
+    goal = json.loads((scene / "truth" / "truth.json").read_text())["goal"]
+    ok, detail = goal_satisfied(goal, objs["box"], objs["plate"])
+    assert ok, (detail, {n: np.round(T[:3, 3], 4).tolist() for n, T in objs.items()})
+    assert np.allclose(run["sim_objects_end"]["box"], objs["box"][:3, 3], atol=1e-3)
+    with np.load(con.config.data / "executions" / x["id"] / "executed.npz") as z:
+        assert len(z["t"]) == run["samples"] and np.all(np.diff(z["t"]) > 0)
+        assert sorted(set(z["piece"].tolist())) == list(range(len(run["plan_ids"])))
 
 
 def test_flagged_second_look_waits_for_the_operator(con, cl, sim):

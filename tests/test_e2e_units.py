@@ -112,3 +112,29 @@ def test_tracking_counts_drift_in_the_world():
 def test_placement_dataclass_roundtrip():
     p = Placement(3, np.eye(4), {"box": np.eye(4)})
     assert p.seed == 3 and "box" in p.T_wo
+
+
+def test_gripper_pieces_cut_at_the_switches():
+    """The plan cut where the gripper state changes (shared by execute_plan and the console): a
+    lead-in from the start configuration, each piece rest-to-rest with its slice of the path
+    parameter, the switch to make at rest after it."""
+    from pipeline.planning.segments import gripper_pieces, switch_rows
+
+    Q = np.arange(7 * 6, dtype=float).reshape(6, 7) / 10.0
+    closed = np.array([False, True, True, True, False, False])
+    s = np.array([0.0, 0.5, 0.6, 0.7, 1.5, 2.0])
+    assert switch_rows(closed) == [1, 4]
+    p = gripper_pieces(Q, closed, s, q_start=np.zeros(7))
+    assert [x.rows.tolist() for x in p] == [[-1, 0], [0, 1], [1, 2, 3, 4], [4, 5]]
+    assert [x.gripper_after for x in p] == [None, True, False, None]
+    assert p[0].s is None and np.allclose(p[0].q, [np.zeros(7), Q[0]])
+    assert np.allclose(p[2].s, s[1:5]) and np.allclose(p[2].q, Q[1:5])
+    assert all(x.moves for x in p)
+    q, s_piece, rows, after = p[1]  # unpacks as a tuple
+    assert after is True and rows.tolist() == [0, 1] and s_piece.tolist() == [0.0, 0.5] and np.allclose(q, Q[:2])
+    # no switch: one piece; a held pose does not move
+    one = gripper_pieces(Q[:3], np.zeros(3, bool))
+    assert len(one) == 1 and one[0].s is None and one[0].gripper_after is None
+    assert not gripper_pieces(np.zeros((2, 7)), [False, True])[0].moves
+    with pytest.raises(InputError):
+        gripper_pieces(Q, closed[:-1])

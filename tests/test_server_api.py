@@ -296,6 +296,9 @@ def test_full_execution_flow(con, cl):
     assert x["status"] == "done", x["error"]
     tr = x["run"]["tracking"]
     assert tr["e_trans"] < 0.01 and tr["e_rot"] < 0.05 and tr["n"] > 10
+    # rest-to-rest pieces, the gripper closed at rest at the grasp waypoint: the robot held the box
+    # (whether it is then put on the plate depends on the transfer here: tests/test_console_closed_loop.py)
+    assert len(x["run"]["plan_ids"]) >= 3 and x["run"]["held"] == "box", x["run"].get("gripper")
     steps = [s["step"] for s in x["steps"]]
     for s in ("created", "align box", "approve box", "optimize base", "move base", "optimize trajectory", "execute"):
         assert s in steps

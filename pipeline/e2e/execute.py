@@ -8,7 +8,8 @@ heartbeat is sent every step (a trial never loses it).
 
 - :func:`drive_base`: the console's non-holonomic controller (:mod:`robot_bridge.base_control`)
   on the robot's *odometry*, to the Stage I pose given in the base frame at the start.
-- :func:`execute_plan`: the Stage II plan cut at its gripper switches into rest-to-rest pieces,
+- :func:`execute_plan`: the Stage II plan cut at its gripper switches into rest-to-rest pieces
+  (:func:`pipeline.planning.segments.gripper_pieces`, which the console uses too),
   each timed by TOPP-RA; the arm rests while the gripper closes or opens (``grasp_dwell``).
   Every control step records the true gripper pose in the world, the finger gap, which object
   is held, and every object's pose.
@@ -136,6 +137,8 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
     kink); default the joint-space distance."""
     from robot_bridge.plan import TrajectoryPlan
 
+    from ..planning.segments import gripper_pieces
+
     sim = clock.sim
     arm = list(sim.model.arm_joints)
     cols = [sim._col[n] for n in arm]
@@ -145,18 +148,15 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
     # open the gripper at rest first
     sim.on_gripper(open_gap, clock.t)
     clock.run(1.5, until=lambda: abs(sim.gap - open_gap) < 1e-4)
-    # pieces: [current -> waypoint 0], then cut where the gripper state changes: the arm arrives
-    # at rest at the switching waypoint, the gripper moves, then the next piece starts
-    switch = {i for i in range(1, len(Q)) if closed[i] != closed[i - 1]}
-    cuts = sorted({0, len(Q) - 1} | switch)
-    S = None if s_waypoints is None else np.asarray(s_waypoints, float)
-    pieces = [(np.vstack([sim.q[cols], Q[0]]), 0, None)] + [
-        (Q[a:b + 1], b, None if S is None else S[a:b + 1]) for a, b in zip(cuts[:-1], cuts[1:])]
+    # pieces (pipeline.planning.segments): [current -> waypoint 0], then cut where the gripper
+    # state changes: the arm arrives at rest at the switching waypoint, the gripper moves, then
+    # the next piece starts
+    pieces = gripper_pieces(Q, closed, s_waypoints, q_start=sim.q[cols])
     wp_times = np.full(len(Q), np.nan)
-    for seq, (q_piece, end, s_piece) in enumerate(pieces, 1):
+    for seq, piece in enumerate(pieces, 1):
         t0 = clock.t
-        if np.linalg.norm(np.diff(q_piece, axis=0), axis=1).sum() > 1e-6:
-            timed = _piece(q_piece, vlim, timing, s_piece)
+        if piece.moves:
+            timed = _piece(piece.q, vlim, timing, piece.s)
             plan = TrajectoryPlan.from_timed(f"{plan_prefix}-{seq}", timed, arm)
             sim.on_trajectory(plan, clock.t)
             refused = [e for e in sim.drain_events() if e.state in ("refused", "duplicate")]
@@ -164,8 +164,7 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
                 return ExecResult(False, f"the robot refused piece {seq}: {refused[0].reason}", wp_times,
                                   clock.t - t_start)
             wt = np.asarray(timed.waypoint_times, float)
-            rows = range(end - len(q_piece) + 1, end + 1)
-            for r, tw in zip(rows, wt):
+            for r, tw in zip(piece.rows, wt):
                 if r >= 0 and np.isnan(wp_times[r]):
                     wp_times[r] = t0 + float(tw)
             done = clock.run(plan.duration + 5.0, until=lambda: sim.active is None)
@@ -174,10 +173,10 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
                 return ExecResult(False, f"piece {seq} was aborted: {aborted[0].reason if aborted else 'timeout'}",
                                   wp_times, clock.t - t_start)
         else:
-            for r in range(end - len(q_piece) + 1, end + 1):
+            for r in piece.rows:
                 if r >= 0 and np.isnan(wp_times[r]):
                     wp_times[r] = t0
-        if end in switch:
-            sim.on_gripper(0.0 if closed[end] else open_gap, clock.t)
+        if piece.gripper_after is not None:
+            sim.on_gripper(0.0 if piece.gripper_after else open_gap, clock.t)
             clock.run(dwell)
     return ExecResult(True, "", wp_times, clock.t - t_start)

@@ -25,10 +25,13 @@ from .result import PlanStatus, SolverStats, Stage1Result, Stage2Result
 from .stage2 import TrajectoryProblem
 
 
-def _finish(robot, Q, T_target, dt, field, cfg, t0, iters, converged, message, cost=np.nan):
+def _finish(robot, Q, T_target, dt, field, cfg, t0, iters, converged, message, cost=np.nan,
+            field_gripper=None):
+    # measured with hrt1's allowed contacts (grasped object, support at the release), so the
+    # statuses compare
     prob = TrajectoryProblem(kin=robot.kin, goal=robot.goal, T_target=T_target, dt=dt,
                              lower=robot.lower, upper=robot.upper, vlim=robot.vlim, cfg=cfg,
-                             spheres=robot.spheres, field=field)
+                             spheres=robot.spheres, field=field, field_gripper=field_gripper)
     seconds = time.perf_counter() - t0
     scene, selfd = prob.clearances(Q)
     et, er = per_pose_errors(robot.kin.fk(Q), T_target)
@@ -45,7 +48,8 @@ def _finish(robot, Q, T_target, dt, field, cfg, t0, iters, converged, message, c
 
 # ---------------------------------------------------------------------- ik (DITTO)
 
-def ik_stage2(robot, T_target, dt, q_start, cfg: Stage2Config, field: PointCloudField | None):
+def ik_stage2(robot, T_target, dt, q_start, cfg: Stage2Config, field: PointCloudField | None,
+              field_gripper: PointCloudField | None = None):
     """Per-waypoint IK; returns (result over the reached waypoints, keep mask over targets)."""
     from ..robot.ik import solve_ik_trajectory
 
@@ -61,7 +65,7 @@ def ik_stage2(robot, T_target, dt, q_start, cfg: Stage2Config, field: PointCloud
     t_node = np.concatenate([[0.0], np.cumsum(dt)])[keep]
     dts = np.diff(t_node)
     out = _finish(robot, Q, T_target[keep], dts, field, cfg, t0, int(np.sum(res.iterations)), True,
-                  f"{int((~keep).sum())} waypoints skipped (no IK solution)")
+                  f"{int((~keep).sum())} waypoints skipped (no IK solution)", field_gripper=field_gripper)
     return out, keep
 
 
@@ -76,7 +80,7 @@ def _sdf_grid(field: PointCloudField, lo, hi, res: float = 0.02):
 
 
 def paper_stage2(robot, T_target, dt, q_start, cfg: Stage2Config, field, ref_indices,
-                 raise_on_failure: bool = True) -> Stage2Result:
+                 raise_on_failure: bool = True, field_gripper=None) -> Stage2Result:
     import casadi as ca
 
     from ..robot.collision import ARM_LINKS
@@ -130,7 +134,7 @@ def paper_stage2(robot, T_target, dt, q_start, cfg: Stage2Config, field, ref_ind
         Qv, conv, stats = np.asarray(opti.debug.value(Q)), False, opti.stats()
     Qv = np.clip(Qv.T.reshape(N, n), robot.lower, robot.upper)
     out = _finish(robot, Qv, T_target, dt, field, cfg, t0, stats.get("iter_count", -1), conv,
-                  f"ipopt: {stats.get('return_status', '?')}")
+                  f"ipopt: {stats.get('return_status', '?')}", field_gripper=field_gripper)
     if raise_on_failure and out.status == PlanStatus.UNREACHABLE:
         bad = np.flatnonzero((out.trans_err > cfg.reach_tol_m) | (out.rot_err > cfg.reach_tol_rad))
         ref = [-1 if i == 0 else int(ref_indices[i - 1]) for i in bad]

@@ -8,6 +8,13 @@ the distance is the unit vector from the nearest point to the query point.
 
 The manipulated object's own points near the grasp are removed (``ignore_near``), so the
 grasp itself is not penalised (paper: "sdf_cost_obstacle" excludes the target object).
+
+The support the object is put down on is the other allowed contact (ours): at the release the
+object stands on it and the fingers, which hold it a few centimetres above its bottom, reach
+down to it (their collision spheres, larger than the fingers, even into it).
+:func:`support_region` selects those points, the ones within a radius of the release pose's
+pad centre and not above it, and :meth:`PointCloudField.without` gives the field without them,
+which the planner uses for the gripper's own spheres only (see :mod:`.stage2`).
 """
 from __future__ import annotations
 
@@ -55,6 +62,11 @@ class PointCloudField:
     def empty(self) -> bool:
         return self.tree is None
 
+    def without(self, drop: np.ndarray) -> PointCloudField:
+        """The same field without the points where ``drop`` (P,) is True."""
+        P = self.points[~np.asarray(drop, dtype=bool)]
+        return PointCloudField(points=P, tree=cKDTree(P) if len(P) else None, max_distance=self.max_distance)
+
     def distance(self, X: np.ndarray, upper: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Distances (...,) and unit gradients (..., 3) at query points X (..., 3).
 
@@ -75,3 +87,11 @@ class PointCloudField:
                 d[hit] = dd[hit]
                 g[hit] = diff / nd[:, None]
         return d.reshape(X.shape[:-1]), g.reshape(X.shape)
+
+
+def support_region(points: np.ndarray, centre, radius: float, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Points (P,) bool within ``radius`` of ``centre`` (3,) and not above it along ``up``: the
+    surface an object held at ``centre`` is put down on."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d = P - np.asarray(centre, dtype=np.float64)
+    return (np.einsum("ij,ij->i", d, d) <= radius * radius) & (d @ np.asarray(up, dtype=np.float64) <= 0.0)

@@ -35,11 +35,12 @@ class GripperPointsConfig:
 class RefineConfig:
     """Reference refinement (outliers, near-duplicates, optional smoothing). Ours, not the paper's.
 
-    Outlier rule: pose i is compared with a least-squares quadratic (in the frame index) fitted
+    Outlier rule: pose i is compared with least-squares polynomials in the frame time fitted
     to its kept ±``window`` neighbours (positions; rotation vectors about the nearest
-    neighbour); it is an outlier when it lies more than max(``outlier_min_m``, ``outlier_k`` ·
-    1.4826 · median deviation) away in position, or the same with ``outlier_min_rad`` in
-    rotation (see :mod:`pipeline.planning.refine`). Near-duplicate rule: a
+    neighbour): a quadratic through both sides and a line through each side alone, the one
+    that explains it best; it is an outlier when it lies more than max(``outlier_min_m``,
+    ``outlier_k`` · 1.4826 · median deviation) away in position, or the same with
+    ``outlier_min_rad`` in rotation (see :mod:`pipeline.planning.refine`). Near-duplicate rule: a
     pose within ``dup_m`` AND ``dup_rad`` of the last kept pose is dropped. The first pose, the
     last pose, the grasp and the release are never dropped.
     """
@@ -53,6 +54,9 @@ class RefineConfig:
     smooth_window: int = 4  # [poses] half window of local-cubic smoothing (ours, on: it halves
     #                         the noise at < 1 mm bias on hand-like paths, see hrt1 bench plan); 0 = off
     smooth_order: int = 3  # [-] polynomial order of the smoother
+    smooth_min_noise_m: float = 0.002  # [m] ours: smooth only a reference whose robust scatter
+    #                                    about its local models is at least this (refine: a
+    #                                    clean one only gets the smoother's bias)
 
     def __post_init__(self):
         if self.window < 1:
@@ -61,7 +65,7 @@ class RefineConfig:
             raise InputError("RefineConfig.smooth_window must be 0 or give more points than smooth_order")
         for n in ("outlier_k", "outlier_min_m", "outlier_min_rad"):
             _positive(f"RefineConfig.{n}", getattr(self, n))
-        for n in ("dup_m", "dup_rad"):
+        for n in ("dup_m", "dup_rad", "smooth_min_noise_m"):
             _positive(f"RefineConfig.{n}", getattr(self, n), allow_zero=True)
 
 
@@ -74,9 +78,10 @@ class Stage1Config:
     n_samples: int = 20  # [poses] N reference poses sampled uniformly along the trajectory
     max_iterations: int = 100  # [-] paper: 100 solver iterations
     n_starts: int = 6  # [-] ours: starts screened (batched IK), the cheapest continued; see stage1
-    base_radius: float = 0.30  # [m] ours: Fetch footprint radius for the clearance term
-    base_clearance: float = 0.05  # [m] ours: extra margin around the footprint
-    lambda_footprint: float = 10.0  # [cost] / [m²] ours: footprint-vs-scene hinge weight
+    base_radius: float = 0.30  # [m] ours: Fetch footprint radius of the flat-disc clearance term
+    #                            (used only without the body's collision spheres, see stage1)
+    base_clearance: float = 0.05  # [m] ours: margin kept between the body and the scene
+    lambda_footprint: float = 10.0  # [cost] / [m²] ours: body-vs-scene hinge weight
     bounds_margin: float = 1.0  # [m] ours: x_min, x_max = scene cloud xy extent ± this
     floor_z: float = 0.05  # [m] points below this height are floor, ignored by the footprint
     tol: float = 1e-3  # [-] relative decrease (actual and GN-predicted) that stops the solver
@@ -119,9 +124,28 @@ class Stage2Config:
     collision_margin: float = 0.03  # [m] hinge starts this far outside a sphere's surface
     self_collision_margin: float = 0.02  # [m] same for arm-vs-body sphere pairs
     grasp_ignore_radius: float = 0.12  # [m] scene points this close to the grasp are the object
+    release_ignore_radius: float = 0.12  # [m] ours: scene points this close to the release pose's
+    #                                      pad centre and not above it are the support the object
+    #                                      is put down on; the gripper's own spheres (palm, fingers)
+    #                                      may touch them, the rest of the robot may not
+    #                                      (collision_field.support_region); 0 = off
     velocity_margin: float = 0.03  # [-] the solver aims at (1 - this) · limit, then projects
-    collision_escalation: tuple[float, ...] = (10.0, 100.0)  # [-] λ1 factors tried on contact
+    collision_escalation: tuple[float, ...] = (1e2, 1e4, 1e6, 1e8)  # [-] ours: λ1 factors tried,
+    #                          in turn, while the solution still penetrates (stage2.solve_stage2):
+    #                          at the paper's λ1 a contact costs less than a 1 mm goal error
+    #                          (λ m (1 mm)² = 0.03 vs λ1 (3 cm)² = 2e-5), so only the arm's
+    #                          self-motion avoids obstacles; the larger factors let the path give
+    #                          way (its errors show in the metrics; reach_tol bounds them)
+    escalation_margin: float = 0.005  # [m] ours: the hinge margin while λ1 is escalated (a narrow
+    #                          one: the path gives way no further than it must; 5 mm gave 6 mm at
+    #                          synth-bottle_on_shelf's grasp where 2 cm gave 8 mm)
     tol: float = 2e-3  # [-] relative cost decrease of an accepted step that stops the solver
+    abs_tol_m: float = 1e-4  # [m] ours: ... or an absolute decrease below what tracking ONE
+    #                          waypoint this much worse costs, λ · m · abs_tol_m² (3e-4 at the
+    #                          paper's λ = 150, m = 200). On a clean reference the goal is met
+    #                          after a few steps and the solver then only crawls along the arm's
+    #                          curved self-motion valley, lowering λ2 Σ‖q̇‖² by ~0.5 % a step
+    #                          (tens of steps for a smoother elbow, no tracking gain)
     reach_tol_m: float = 0.05  # [m] a waypoint farther than this from its target is unreached
     reach_tol_rad: float = 0.30  # [rad] same for rotation (noise within it shows in the metrics)
     warm_stride: int = 8  # [poses] sequential-IK warm start on every k-th pose, interpolated
@@ -129,7 +153,9 @@ class Stage2Config:
     def __post_init__(self):
         for n in ("lambda_goal", "dt", "approach_dt", "reach_tol_m", "reach_tol_rad"):
             _positive(f"Stage2Config.{n}", getattr(self, n))
-        for n in ("lambda_collision", "lambda_velocity", "standoff", "collision_margin"):
+        _positive("Stage2Config.abs_tol_m", self.abs_tol_m, allow_zero=True)
+        for n in ("lambda_collision", "lambda_velocity", "standoff", "collision_margin",
+                  "grasp_ignore_radius", "release_ignore_radius", "escalation_margin"):
             _positive(f"Stage2Config.{n}", getattr(self, n), allow_zero=True)
         if not 0.0 <= self.velocity_margin < 0.5:
             raise InputError("Stage2Config.velocity_margin must be in [0, 0.5)")

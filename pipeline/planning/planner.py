@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import InputError, NoSolutionFound
 from ..geometry import invert
-from .collision_field import PointCloudField
+from .collision_field import PointCloudField, support_region
 from .config import PlanConfig
 from .costs import GoalModel, sample_gripper_points, standoff_pose
 from .kinematics import ArmKinematics
@@ -87,9 +87,12 @@ def _ik_fallback(robot: PlanningRobot):
     return f
 
 
-def segment_dt(kept_indices: np.ndarray, dt: float, approach_dt: float) -> np.ndarray:
-    """Δt of the standoff segment, then dt × (REF frames between consecutive kept poses)."""
-    gaps = np.diff(np.asarray(kept_indices)).astype(np.float64)
+def segment_dt(kept_indices: np.ndarray, dt: float, approach_dt: float, frames=None) -> np.ndarray:
+    """Δt of the standoff segment, then dt × (REF frames between consecutive kept poses): the
+    rows' ``frames`` when the reference has them (a sparse live reference), else the rows."""
+    k = np.asarray(kept_indices)
+    x = k if frames is None else np.asarray(frames, dtype=np.float64)[k]
+    gaps = np.diff(x).astype(np.float64)
     return np.concatenate([[approach_dt], dt * gaps])
 
 
@@ -104,11 +107,24 @@ def gripper_states(kept_indices, grasp_index, release_index) -> np.ndarray:
 
 
 def build_field(points_x, T_grasp_x, cfg: PlanConfig) -> PointCloudField | None:
+    """The scene's distance field, the grasped object's points near the grasp left out."""
     if points_x is None:
         return None
     near = None if T_grasp_x is None else T_grasp_x[:3, 3][None]
     return PointCloudField.build(points_x, max_distance=0.5, ignore_near=near,
                                  ignore_radius=cfg.stage2.grasp_ignore_radius, voxel=0.01)
+
+
+def build_fields(points_x, T_grasp_x, T_release_x, cfg: PlanConfig):
+    """(field, field_gripper): the scene for the robot (:func:`build_field`) and for the
+    gripper's own spheres, which also leaves out the support at the release
+    (:func:`.collision_field.support_region`); field_gripper is None when that removes nothing."""
+    field = build_field(points_x, T_grasp_x, cfg)
+    r = cfg.stage2.release_ignore_radius
+    if field is None or field.empty or T_release_x is None or r <= 0:
+        return field, None
+    drop = support_region(field.points, T_release_x[:3, 3], r)
+    return field, (field.without(drop) if drop.any() else None)
 
 
 def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
@@ -128,7 +144,8 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
         raise InputError(f"q_start: joint {robot.joint_names[j]} = {q_start[j]:.4f} rad is outside "
                          f"[{robot.lower[j]:.4f}, {robot.upper[j]:.4f}]")
     t = time.perf_counter()
-    refined = refine_reference(request.T_be, request.grasp_index, request.release_index, config.refine)
+    refined = refine_reference(request.T_be, request.grasp_index, request.release_index, config.refine,
+                               frames=request.frames)
     if method == "ik":  # DITTO executes the raw reference: no outlier removal, no smoothing
         ref = RefineResult(T_be=request.T_be.copy(), kept_indices=np.arange(len(request.T_be)), dropped=())
     else:
@@ -149,18 +166,21 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
             # takes hrt1's base, so its Stage I runs on the refined reference as hrt1's does
             T_s1 = np.concatenate([standoff_pose(refined.T_be[0], config.stage2.standoff)[None], refined.T_be])
             stage1 = solve_stage1(robot.kin, robot.goal, T_s1, q_start, robot.lower, robot.upper,
-                                  config.stage1, request.points_b)
+                                  config.stage1, request.points_b,
+                                  body_spheres=(robot.spheres.body_c, robot.spheres.body_r))
         seconds["stage1"] = stage1.stats.seconds
         T_bx = stage1.T_bx
     T_xb = invert(T_bx)
     T_xe = T_xb[None] @ ref.T_be
     points_x = None if request.points_b is None else request.points_b @ T_xb[:3, :3].T + T_xb[:3, 3]
     T_target = np.concatenate([standoff_pose(T_xe[0], config.stage2.standoff)[None], T_xe])
-    dt = segment_dt(ref.kept_indices, config.stage2.dt, config.stage2.approach_dt)
-    grasp_row = None
+    dt = segment_dt(ref.kept_indices, config.stage2.dt, config.stage2.approach_dt, request.frames)
+    grasp_row = release_row = None  # both are never dropped by the refinement
     if request.grasp_index is not None:
         grasp_row = T_xe[int(np.flatnonzero(ref.kept_indices == request.grasp_index)[0])]
-    field = build_field(points_x, grasp_row, config)
+    if request.release_index is not None:
+        release_row = T_xe[int(np.flatnonzero(ref.kept_indices == request.release_index)[0])]
+    field, field_gripper = build_fields(points_x, grasp_row, release_row, config)
 
     # Stage II
     kept = ref.kept_indices
@@ -171,15 +191,16 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
         s2 = solve_stage2(robot.kin, robot.goal, T_target, dt, q_start, robot.lower, robot.upper,
                           robot.vlim, config.stage2, spheres=robot.spheres, field=field,
                           ref_indices=kept, raise_on_failure=raise_on_failure,
-                          ik_fallback=_ik_fallback(robot), seeds=seeds)
+                          ik_fallback=_ik_fallback(robot), seeds=seeds, field_gripper=field_gripper)
     elif method == "paper":
         from .baselines import paper_stage2
 
-        s2 = paper_stage2(robot, T_target, dt, q_start, config.stage2, field, kept, raise_on_failure)
+        s2 = paper_stage2(robot, T_target, dt, q_start, config.stage2, field, kept, raise_on_failure,
+                          field_gripper=field_gripper)
     else:
         from .baselines import ik_stage2
 
-        s2, keep_mask = ik_stage2(robot, T_target, dt, q_start, config.stage2, field)
+        s2, keep_mask = ik_stage2(robot, T_target, dt, q_start, config.stage2, field, field_gripper)
         kept = kept[keep_mask[1:]]
     seconds["stage2"] = s2.stats.seconds
 

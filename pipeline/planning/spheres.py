@@ -4,11 +4,15 @@ With the torso held fixed, the body spheres (base, torso, head) are static in {b
 sphere is attached to the link after some arm joint k: its centre at configuration q is
 ``G_k(q) c(0)`` (see :mod:`.kinematics`). Self-collision is evaluated per checked link pair
 (:data:`pipeline.robot.collision.SELF_COLLISION_PAIRS`), sphere pair by sphere pair. A broad
-phase runs first: every link gets a bounding sphere of its collision spheres (rigid with the
-link, so it stays a bound at every configuration), and only the checked link pairs whose
-bounding spheres come within the margin at a node are expanded into their sphere pairs. The
-result is exactly the set of sphere pairs the narrow phase would keep, found without testing
-the ~1000 sphere pairs at every node.
+phase runs first: every link's spheres are split into small groups (at most
+:data:`GROUP_SIZE` spheres, by recursive median splits along the longest extent), every group
+gets a bounding sphere (rigid with its link, so it stays a bound at every configuration), and
+only the group pairs of checked link pairs whose bounding spheres come within the margin at a
+node are expanded into their sphere pairs. The result is exactly the set of sphere pairs the
+narrow phase would keep, found without testing the ~1000 sphere pairs at every node. Groups,
+not whole links: the body links are large (the base's bounding sphere has a 0.42 m radius), so
+whole-link bounds near the shoulder expanded ~600 sphere pairs per node of which a handful
+were within reach.
 """
 from __future__ import annotations
 
@@ -22,6 +26,12 @@ ARM_LINK_DEPTH: dict[str, int] = {
     "elbow_flex_link": 4, "forearm_roll_link": 5, "wrist_flex_link": 6, "wrist_roll_link": 7,
     "gripper_link": 7, "r_gripper_finger_link": 7, "l_gripper_finger_link": 7,
 }
+
+#: the most spheres in a broad-phase group (see the module docstring)
+GROUP_SIZE = 4
+
+#: the links that hold the object: their spheres may touch the support at the release (stage2)
+GRIPPER_LINKS: tuple[str, ...] = ("gripper_link", "r_gripper_finger_link", "l_gripper_finger_link")
 
 
 @dataclass(frozen=True)
@@ -40,23 +50,27 @@ class RobotSpheres:
     pair_J: np.ndarray  # (P,) partner: arm sphere index, or S + body sphere index
     body_tree: object = None  # unused (kept for callers that read it)
     link_members: tuple = ()  # per link of ``links``: combined sphere indices (arm < S <= body)
-    lp_a: np.ndarray | None = None  # (Lp,) checked link pairs: link index a (an arm link)
-    lp_b: np.ndarray | None = None  # (Lp,) partner link index
+    lp_a: np.ndarray | None = None  # (Lp,) group pairs of the checked link pairs: group a (arm)
+    lp_b: np.ndarray | None = None  # (Lp,) partner group
     lp_off: np.ndarray | None = None  # (Lp+1,) CSR offsets into lp_I / lp_J
-    lp_I: np.ndarray | None = None  # sphere pairs of the link pairs: arm sphere index
+    lp_I: np.ndarray | None = None  # sphere pairs of the group pairs: arm sphere index
     lp_J: np.ndarray | None = None  # partner: arm index or S + body index
+    group_members: tuple = ()  # broad-phase groups: combined sphere indices (one link each)
 
     def __post_init__(self):
+        gripper = np.array([self.links[k] in GRIPPER_LINKS for k in self.link_of[:len(self.radius)]], dtype=bool)
+        object.__setattr__(self, "_gripper", gripper)
         if self.lp_a is None:
             return
         S = self.n_arm
         rb = np.concatenate([self.radius, self.body_r])
         allc0 = np.concatenate([self.c0, self.body_c])
-        nL = len(self.links)
+        groups = self.group_members or self.link_members
+        nL = len(groups)
         centre = np.zeros((nL, 3))
         R = np.zeros(nL)
-        avg = np.zeros((nL, S))  # link centre = mean of its arm sphere centres (rigid motion)
-        for k, mem in enumerate(self.link_members):
+        avg = np.zeros((nL, S))  # group centre = mean of its arm sphere centres (rigid motion)
+        for k, mem in enumerate(groups):
             if len(mem) == 0:
                 continue
             centre[k] = allc0[mem].mean(0)
@@ -67,7 +81,7 @@ class RobotSpheres:
         object.__setattr__(self, "_link_c0", centre)
         object.__setattr__(self, "_link_R", R)
         object.__setattr__(self, "_link_avg", avg)
-        object.__setattr__(self, "_link_is_arm", np.array([len(m) > 0 and m[0] < S for m in self.link_members]))
+        object.__setattr__(self, "_link_is_arm", np.array([len(m) > 0 and m[0] < S for m in groups]))
         object.__setattr__(self, "_lp_count", np.diff(self.lp_off))
         groups = [(int(d), np.flatnonzero(self.depth == d)) for d in np.unique(self.depth)]
         object.__setattr__(self, "_depth_groups", groups)
@@ -91,6 +105,11 @@ class RobotSpheres:
     @property
     def n_arm(self) -> int:
         return len(self.radius)
+
+    @property
+    def gripper(self) -> np.ndarray:
+        """(S,) bool: the arm spheres on :data:`GRIPPER_LINKS` (palm and fingers)."""
+        return self._gripper
 
     @classmethod
     def from_model(cls, model, torso: float = 0.0, finger: float = 0.05,
@@ -134,17 +153,24 @@ class RobotSpheres:
         kd_arm = np.array([i for i, n in enumerate(arm_names) if n in full_body], dtype=np.int64)
         body_c = centers[~arm]
         members = tuple(np.sort(pos[np.flatnonzero(link_idx == k)]).astype(np.int64) for k in range(len(links)))
+        allc = np.concatenate([centers[arm], body_c])
+        groups, of_link = [], []
+        for k, mem in enumerate(members):
+            for grp in _split_groups(mem, allc):
+                groups.append(grp)
+                of_link.append(k)
+        of_link = np.array(of_link)
         lp_a, lp_b, off, LI, LJ = [], [], [0], [], []
         for a, b in rc.SELF_COLLISION_PAIRS:
             ka, kb = links.index(a), links.index(b)
-            if len(members[ka]) == 0 or len(members[kb]) == 0:
-                continue
-            gi, gj = np.meshgrid(members[ka], members[kb], indexing="ij")
-            lp_a.append(ka)
-            lp_b.append(kb)
-            LI.append(gi.ravel())
-            LJ.append(gj.ravel())
-            off.append(off[-1] + gi.size)
+            for ga in np.flatnonzero(of_link == ka):
+                for gb in np.flatnonzero(of_link == kb):
+                    gi, gj = np.meshgrid(groups[ga], groups[gb], indexing="ij")
+                    lp_a.append(ga)
+                    lp_b.append(gb)
+                    LI.append(gi.ravel())
+                    LJ.append(gj.ravel())
+                    off.append(off[-1] + gi.size)
         return cls(c0=centers[arm], radius=radii[arm], depth=depth[arm],
                    link_of=np.concatenate([link_idx[arm], link_idx[~arm]]),
                    body_c=body_c, body_r=radii[~arm], links=links, kd_arm=kd_arm,
@@ -152,7 +178,7 @@ class RobotSpheres:
                    body_tree=cKDTree(body_c), link_members=members,
                    lp_a=np.array(lp_a, np.int64), lp_b=np.array(lp_b, np.int64),
                    lp_off=np.array(off, np.int64), lp_I=np.concatenate(LI).astype(np.int64),
-                   lp_J=np.concatenate(LJ).astype(np.int64))
+                   lp_J=np.concatenate(LJ).astype(np.int64), group_members=tuple(groups))
 
     def self_pairs(self, C: np.ndarray, margin: float, k: int = 8):
         """Checked sphere pairs within reach at every node of C (B, S, 3).
@@ -162,8 +188,8 @@ class RobotSpheres:
         signed distances ‖c_i − c_j‖ − r_i − r_j, for every checked pair with a signed distance
         below ``margin`` (a few farther ones may be listed too, with h ≤ 0). ``k`` is unused.
         """
-        # broad phase: link bounding spheres
-        Lc = np.einsum("ls,bsk->blk", self._link_avg, C)  # arm links (rows of body links are 0)
+        # broad phase: group bounding spheres
+        Lc = np.matmul(self._link_avg, C)  # arm groups (rows of body groups are 0); not einsum: 60x slower
         Lc[:, ~self._link_is_arm] = self._link_c0[~self._link_is_arm]
         d = Lc[:, self.lp_a] - Lc[:, self.lp_b]  # (B, Lp, 3)
         reach = self._link_R[self.lp_a] + self._link_R[self.lp_b] + margin
@@ -191,3 +217,16 @@ class RobotSpheres:
         sd = dist - self._rb[i] - self._rb[j]
         u = diff / np.maximum(dist, 1e-12)[:, None]
         return b, i, j, margin - sd, u, sd
+
+
+def _split_groups(idx: np.ndarray, centres: np.ndarray, size: int = GROUP_SIZE) -> list[np.ndarray]:
+    """Sphere indices ``idx`` split into groups of at most ``size`` by recursive median splits
+    along the longest extent of their ``centres`` (rows of the combined index)."""
+    idx = np.asarray(idx, dtype=np.int64)
+    if len(idx) <= size:
+        return [np.sort(idx)] if len(idx) else []
+    P = centres[idx]
+    ax = int(np.argmax(P.max(0) - P.min(0)))
+    order = idx[np.argsort(P[:, ax], kind="stable")]
+    h = len(order) // 2
+    return _split_groups(order[:h], centres, size) + _split_groups(order[h:], centres, size)

@@ -12,8 +12,14 @@ base frame {b}, and the new base {x} at T_bx = planar(x, y, θ):
 
 λ_effort = 0.01, λ_goal = 1. Bounds x_min, x_max: the scene cloud's xy extent in {b}, widened by
 ``bounds_margin`` (the base stays where the camera has seen the scene). Ours, added: a hinge on
-the base footprint's clearance to the scene's non-floor points (a circle of ``base_radius``),
-so the chosen base is not inside the table. Ours, added: a reach-margin hinge
+the clearance of the robot's body to the scene's non-floor points, so the chosen base is not
+inside the table: λ_footprint · Σ_s max(0, ρ_s + ``base_clearance`` − d(T_bx c_s))² over the
+body's collision spheres (base, torso, head at the plan's torso height; c_s, ρ_s in {x}), so
+the base may stand under a table top's overhang as the robot can, where the body is clear of
+it. (A flat disc of ``base_radius`` against every point below 2 m, the fallback without the
+spheres, kept the base 0.35 m from a table top's edge: the live synthetic scenes that need the
+base 0.2 m closer to the table then got a base on the far side of the table.) Ours, added: a
+reach-margin hinge
 (:class:`ReachModel`, ``lambda_reach`` · Σ_k max(0, d_k − 0.95 · d_max)², d_k the shortest
 shoulder-to-wrist distance of sample k from the base, d_max the straight arm's). The paper's
 cost alone puts the base at the edge of reach (λ_effort pulls it back until the arm is
@@ -42,6 +48,11 @@ milliseconds:
    a relative decrease below ``tol`` (actual and Gauss–Newton-predicted) or an absolute one
    below ``abs_tol`` (a task reachable from where the robot stands has an optimum of cost ~0,
    approached linearly, where a relative test alone ran the full 100 iterations).
+4. **Re-seeding.** A solve that ends unconverged has usually crawled: a sample's arm resting on
+   a joint limit cannot follow the base along the valley and blocks it (seen from a start
+   1.3 m off: 100 iterations, three times the optimal cost). Those samples are re-solved at the
+   reached base from their neighbours' arms and the two standard seeds, the answer on target
+   with the fewest joints at a limit is kept, and the solve continues once from there.
 """
 from __future__ import annotations
 
@@ -118,18 +129,21 @@ class ReachModel:
 
 
 class _BaseProblem:
-    def __init__(self, kin, goal, T_ref, lower, upper, cfg: Stage1Config, points_b):
+    def __init__(self, kin, goal, T_ref, lower, upper, cfg: Stage1Config, points_b, body=None):
         self.kin, self.goal, self.cfg = kin, goal, cfg
         self.f_ref = goal.features(T_ref)
         self.T_ref = T_ref
         self.N, self.n = len(T_ref), kin.n
         self.lower, self.upper = lower, upper
-        self.tree = None
+        self.tree = self.tree3 = None
         if points_b is not None and len(points_b):
             P = points_b[(points_b[:, 2] > cfg.floor_z) & (points_b[:, 2] < 2.0)]
             lo, hi = points_b[:, :2].min(0), points_b[:, :2].max(0)
             self.box = (lo - cfg.bounds_margin, hi + cfg.bounds_margin)
-            if len(P):
+            if len(P) and body is not None:  # the body's spheres against the scene (3D)
+                self.body_c, self.body_r = (np.asarray(a, dtype=np.float64) for a in body)
+                self.tree3, self.P3 = cKDTree(P), P
+            elif len(P):  # fallback: a disc of base_radius against every point (2D)
                 self.tree = cKDTree(P[:, :2])
                 self.P2 = P[:, :2]
         else:
@@ -160,6 +174,21 @@ class _BaseProblem:
         cost = le * float(base @ base)
         gb = le * base
         Hbb = le * np.eye(3)
+        if self.tree3 is not None:
+            c, s = np.cos(base[2]), np.sin(base[2])
+            Rc = self.body_c @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # R(θ) c_s
+            X = Rc + np.array([base[0], base[1], 0.0])
+            rad = self.body_r + cfg.base_clearance
+            d, i = self.tree3.query(X, k=1, distance_upper_bound=float(rad.max()))
+            act = np.isfinite(d) & (d < rad)
+            if act.any():
+                h = rad[act] - d[act]
+                u = (X[act] - self.P3[i[act]]) / np.maximum(d[act], 1e-9)[:, None]
+                # dh/d(x, y, θ) = −u · (e_x, e_y, e_z × R c)
+                J = -np.stack([u[:, 0], u[:, 1], u[:, 1] * Rc[act, 0] - u[:, 0] * Rc[act, 1]], axis=1)
+                cost += cfg.lambda_footprint * float(h @ h)
+                Hbb = Hbb + cfg.lambda_footprint * (J.T @ J)
+                gb = gb + cfg.lambda_footprint * (J.T @ h)
         if self.tree is not None:
             rad = cfg.base_radius + cfg.base_clearance
             d, i = self.tree.query(base[:2], k=1, distance_upper_bound=rad)
@@ -191,6 +220,43 @@ class _BaseProblem:
         Q, _ = solve_samples(self.kin, self.goal, A_inv[None] @ self.T_ref, z[3:].reshape(self.N, self.n),
                              self.lower, self.upper, iters=iters)
         return np.concatenate([base, Q.ravel()])
+
+    def reseed_limited(self, z, seeds, iters: int = 30):
+        """z with the arms of the samples that rest on a joint limit re-solved at z's base from
+        their neighbours' arms and ``seeds``: per sample the answer on target (or no worse than
+        before) with the fewest joints at a limit; None when no sample changes (docstring, 4)."""
+        N, n = self.N, self.n
+        Q = z[3:].reshape(N, n).copy()
+
+        def at(X):  # joints at a limit
+            return np.sum((X <= self.lower + 1e-9) | (X >= self.upper - 1e-9), axis=-1)
+
+        stuck = np.flatnonzero(at(Q) > 0)
+        if len(stuck) == 0:
+            return None
+        T_loc = np.linalg.inv(planar_T(*z[:3]))[None] @ self.T_ref[stuck]
+        cands = [Q[np.maximum(stuck - 1, 0)], Q[np.minimum(stuck + 1, N - 1)]]
+        cands += [np.broadcast_to(np.clip(q, self.lower, self.upper), (len(stuck), n)) for q in seeds]
+        K = len(cands)
+        Qc, cc = ik_batch(self.kin, self.goal, np.concatenate([T_loc] * K), np.concatenate(cands),
+                          self.lower, self.upper, iters=iters, good=self.goal.m * 1e-8)
+        Qc, cc = Qc.reshape(K, len(stuck), n), cc.reshape(K, len(stuck))
+        c0 = self.goal_cost(Q[stuck], T_loc)
+        changed = False
+        for a, k in enumerate(stuck):
+            ok = cc[:, a] <= np.maximum(c0[a], self.goal.m * 1e-8)
+            if not ok.any():
+                continue
+            lim = np.where(ok, at(Qc[:, a]), n + 1)
+            b = int(np.lexsort((cc[:, a], lim))[0])  # fewest joints at a limit, then the cheapest
+            if lim[b] < at(Q[k]):
+                Q[k], changed = Qc[b, a], True
+        return np.concatenate([z[:3], Q.ravel()]) if changed else None
+
+    def goal_cost(self, Q, T_loc):
+        """Σ r² of c_goal per sample for arms Q (K, n) and local targets T_loc (K, 4, 4)."""
+        r = self.goal.features(self.kin.fk(Q)) - self.goal.features(T_loc)
+        return np.einsum("kr,kr->k", r, r)
 
     def evaluate(self, z):
         cfg, N, n = self.cfg, self.N, self.n
@@ -385,11 +451,13 @@ def _starts(T_s: np.ndarray, guesses) -> list[np.ndarray]:
 
 def solve_stage1(kin: ArmKinematics, goal: GoalModel, T_be_ref: np.ndarray, q_start: np.ndarray,
                  lower, upper, cfg: Stage1Config | None = None, points_b=None,
-                 initial_bases=None) -> Stage1Result:
+                 initial_bases=None, body_spheres=None) -> Stage1Result:
     """Choose the base pose for the reference T_be_ref (K, 4, 4) given in the current base {b}.
 
     ``initial_bases``: the caller's guesses of (x, y, θ) (default: the current pose, zeros);
-    the analytic starts are added to them up to ``cfg.n_starts`` in all.
+    the analytic starts are added to them up to ``cfg.n_starts`` in all. ``body_spheres``:
+    (centres (Sb, 3), radii (Sb,)) of the robot body in its base frame, for the clearance to
+    the scene (default: the flat ``base_radius`` disc).
     """
     cfg = cfg or Stage1Config()
     t0 = time.perf_counter()
@@ -399,7 +467,7 @@ def solve_stage1(kin: ArmKinematics, goal: GoalModel, T_be_ref: np.ndarray, q_st
     lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
     margin = np.minimum(cfg.joint_margin, 0.25 * (upper - lower))
     lower, upper = lower + margin, upper - margin
-    prob = _BaseProblem(kin, goal, T_s, lower, upper, cfg, points_b)
+    prob = _BaseProblem(kin, goal, T_s, lower, upper, cfg, points_b, body_spheres)
     guesses = [np.zeros(3)] if initial_bases is None else list(initial_bases)
     starts = _starts(T_s, guesses)
     starts = starts[: max(cfg.n_starts, len(guesses))]
@@ -421,6 +489,13 @@ def solve_stage1(kin: ArmKinematics, goal: GoalModel, T_be_ref: np.ndarray, q_st
     log.debug("stage1 screening: %s", [(np.round(b, 3).tolist(), round(float(c), 4)) for b, c in zip(starts, screen)])
     z0 = np.concatenate([starts[best], Qs[best * N:(best + 1) * N].ravel()])
     z, cost, it, conv = prob.solve(z0, cfg.max_iterations)
+    if not conv:
+        z1 = prob.reseed_limited(z, seeds)
+        if z1 is not None:
+            z1, cost1, it1, conv1 = prob.solve(z1, cfg.max_iterations)
+            it += it1
+            if cost1 < cost:
+                z, cost, conv = z1, cost1, conv1
     total_it = SCREEN_ITERATIONS + it
     base = z[:3]
     Q = z[3:].reshape(N, n)

@@ -13,14 +13,24 @@ subject to q_min ≤ q_i ≤ q_max and |q̇_i| ≤ q̇_max (per joint), with λ 
 λ2 = 0.01. The robot is at rest at both ends (q̇_0 = q̇_T = 0 in the paper): with a fixed Δt a
 literal q̇_0 = 0 would force q_1 = q_0 and collapse the standoff onto the first pose, so rest
 at the ends is imposed where it has meaning, by the time parameterization (TOPP-RA starts and
-ends at zero speed). Δt_i is 0.1 s times the number of REF frames between kept poses (so
-dropping near-duplicates keeps real time), and ``approach_dt`` for the standoff segment.
+ends at zero speed). Δt_i is 0.1 s times the number of REF frames between kept poses (the
+rows' ``frames`` when the reference has them, so a sparse live reference and dropped
+near-duplicates keep real time), and ``approach_dt`` for the standoff segment.
+
+Allowed contacts (c_collision ignores them): the grasped object's own points near the grasp
+(removed from the scene, the paper's rule) and, ours, the support the object is put down on:
+scene points within ``release_ignore_radius`` of the release pose's pad centre and not above
+it are left out for the gripper's own spheres (palm, fingers) only (``field_gripper``); the
+rest of the robot still sees them, and every sphere sees every other point at every node.
 
 Solver (ours): Levenberg–Marquardt on the least-squares residuals of all terms. The goal term
 uses the exact 12-residual form of c_goal (:class:`.costs.GoalModel`); velocity residuals
 couple only neighbouring nodes, so the Gauss–Newton normal matrix is block tridiagonal with
 diagonal off-diagonal blocks, i.e. banded with half-bandwidth n = 7, and each step is one
-banded Cholesky solve (LAPACK pbsv via ``scipy.linalg.solveh_banded``), O(T n³). Bounds:
+banded Cholesky solve (LAPACK pbsv via ``scipy.linalg.solveh_banded``), O(T n³), damped by
+Nielsen's gain-ratio rule (:func:`solve_lm`). Collision escalation: while the solution still
+penetrates, λ1 is raised (``collision_escalation``) and the hinge margin narrowed, warm from
+the last solution (the paper's λ1 can only use the arm's self-motion). Bounds:
 joint positions by projection of every step onto the box; velocity bounds by a quadratic
 penalty on the excess over (1 − margin)·limit, raised ×10 until met, followed by an exact
 feasibility projection (a forward rate limiter, which always yields a sequence inside both the
@@ -65,7 +75,9 @@ class TrajectoryProblem:
     cfg: Stage2Config
     spheres: RobotSpheres | None = None
     field: PointCloudField | None = None
+    field_gripper: PointCloudField | None = None  # the gripper's spheres' scene (default: field)
     lambda_collision: float | None = None  # overrides cfg (escalation)
+    collision_margin: float | None = None  # overrides cfg (escalation)
 
     def __post_init__(self):
         self.f_ref = self.goal.features(self.T_target)
@@ -76,6 +88,8 @@ class TrajectoryProblem:
         self._cache = None  # candidate pairs / spheres near contact, see _candidates
         if self.lambda_collision is None:
             self.lambda_collision = self.cfg.lambda_collision
+        if self.collision_margin is None:
+            self.collision_margin = self.cfg.collision_margin
 
     # ------------------------------------------------------------------ residual pieces
 
@@ -125,10 +139,10 @@ class TrajectoryProblem:
             C = self._sphere_centers(G)
             lam1 = self.lambda_collision
             cache = self._candidates(C)
-            if cache["scene_b"] is not None and len(cache["scene_b"]):
-                rho = self.spheres.radius + cfg.collision_margin
+            if len(cache["scene_b"]):
+                rho = self.spheres.radius + self.collision_margin
                 b, s = cache["scene_b"], cache["scene_s"]
-                d, grad = self.field.distance(C[b, s], upper=float(rho.max()) + 1e-3)
+                d, grad = self._scene_distance(C[b, s], s, upper=float(rho.max()) + 1e-3)
                 h = np.maximum(rho[s] - d, 0.0)
                 coll += lam1 * float(np.sum(h * h))
                 act = h > 0
@@ -148,34 +162,72 @@ class TrajectoryProblem:
             return cost, terms
         return cost, terms, H, g, off
 
-    _SLACK = 0.10  # [m] candidate lists hold everything within margin + this
+    _SLACK = 0.04  # [m] candidate lists hold everything within margin + this
 
     def _candidates(self, C: np.ndarray) -> dict:
         """Sphere (scene) and sphere-pair (self) candidates that can have a non-zero hinge.
 
-        Built with an extra ``_SLACK`` and reused while no sphere has moved more than half of
-        it since (a distance changes at most by the displacement, twice for a pair), so the
-        reuse is exact, not an approximation.
+        Built with an extra ``_SLACK`` and, node by node, reused while none of the node's
+        spheres has moved more than half of it since the node's lists were built (a distance
+        changes at most by the displacement, twice for a pair), so the reuse is exact, not an
+        approximation; only the nodes that moved more are rebuilt (late iterations move few).
         """
         c = self._cache
-        if (c is not None and c["C"].shape == C.shape
-                and np.max(np.linalg.norm(C - c["C"], axis=-1)) < self._SLACK / 2):
-            return c
+        B = len(C)
+        if c is None or c["C"].shape != C.shape:
+            e = np.zeros(0, np.int64)
+            c = {"C": C.copy(), "scene_b": e, "scene_s": e, "pair": (e, e, e)}
+            moved = np.arange(B)
+        else:
+            moved = np.flatnonzero(np.max(np.einsum("bsk,bsk->bs", C - c["C"], C - c["C"]), axis=1)
+                                   >= (self._SLACK / 2) ** 2)
+            if len(moved) == 0:
+                return c
         cfg, sp = self.cfg, self.spheres
-        c = {"C": C.copy(), "scene_b": None, "scene_s": None}
+        redo = np.zeros(B, dtype=bool)
+        redo[moved] = True
+        Cm = C[moved]
         if self.field is not None and not self.field.empty:
-            rho = sp.radius + cfg.collision_margin
-            d, _ = self.field.distance(C, upper=float(rho.max()) + self._SLACK)
-            b, s = np.nonzero(d < rho[None, :] + self._SLACK)
-            c["scene_b"], c["scene_s"] = b, s
-        b, i, j, _, _, sd = sp.self_pairs(C, cfg.self_collision_margin + self._SLACK)
+            rho = sp.radius + self.collision_margin
+            d = self._scene_distance_all(Cm, upper=float(rho.max()) + self._SLACK)
+            bm, s = np.nonzero(d < rho[None, :] + self._SLACK)
+            old = ~redo[c["scene_b"]]
+            c["scene_b"] = np.concatenate([c["scene_b"][old], moved[bm]])
+            c["scene_s"] = np.concatenate([c["scene_s"][old], s])
+        bm, i, j, _, _, sd = sp.self_pairs(Cm, cfg.self_collision_margin + self._SLACK)
         keep = sd < cfg.self_collision_margin + self._SLACK
-        c["pair"] = (b[keep], i[keep], j[keep])
+        pb, pi, pj = c["pair"]
+        old = ~redo[pb]
+        c["pair"] = (np.concatenate([pb[old], moved[bm[keep]]]), np.concatenate([pi[old], i[keep]]),
+                     np.concatenate([pj[old], j[keep]]))
+        c["C"][moved] = Cm
         self._cache = c
         return c
 
     def _sphere_centers(self, G: np.ndarray) -> np.ndarray:
         return self.spheres.centers(G)
+
+    def _scene_distance(self, X: np.ndarray, s: np.ndarray, upper: float) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (K,) and gradients (K, 3) of the centres X (K, 3) of spheres s (K,) to the
+        scene: ``field_gripper`` (the release support left out) for the gripper's spheres,
+        ``field`` for every other sphere."""
+        if self.field_gripper is None:
+            return self.field.distance(X, upper=upper)
+        g = self.spheres.gripper[s]
+        d, grad = np.empty(len(s)), np.empty((len(s), 3))
+        d[~g], grad[~g] = self.field.distance(X[~g], upper=upper)
+        d[g], grad[g] = self.field_gripper.distance(X[g], upper=upper)
+        return d, grad
+
+    def _scene_distance_all(self, C: np.ndarray, upper: float) -> np.ndarray:
+        """Distances (B, S) of every sphere centre C (B, S, 3) to its scene (see _scene_distance)."""
+        if self.field_gripper is None:
+            return self.field.distance(C, upper=upper)[0]
+        g = self.spheres.gripper
+        d = np.empty(C.shape[:2])
+        d[:, ~g] = self.field.distance(C[:, ~g], upper=upper)[0]
+        d[:, g] = self.field_gripper.distance(C[:, g], upper=upper)[0]
+        return d
 
     def _point_jac(self, W, O, c, depth, b) -> np.ndarray:
         """Jacobians (K, 3, n) of points c (K, 3) on links of ``depth`` at nodes ``b``."""
@@ -213,7 +265,7 @@ class TrajectoryProblem:
         C = self._sphere_centers(G)
         scene = float("inf")
         if self.field is not None and not self.field.empty:
-            d, _ = self.field.distance(C, upper=2.0)
+            d = self._scene_distance_all(C, upper=2.0)
             scene = float(np.min(d - self.spheres.radius[None, :]))
         _, _, _, _, _, sd = self.spheres.self_pairs(C, 0.05)
         selfd = float(sd.min()) if len(sd) else float("inf")
@@ -390,12 +442,29 @@ def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
 
 # ---------------------------------------------------------------------- solver
 
+def _model_decrease(H: np.ndarray, g: np.ndarray, off: np.ndarray, s: np.ndarray) -> float:
+    """Decrease −(2 gᵀs + sᵀHs) of the Gauss–Newton model of the cost for the step s (N, n)
+    (H block tridiagonal: diagonal blocks H (N, n, n), diagonal off-diagonal blocks off)."""
+    Hs = np.einsum("bij,bj->bi", H, s)
+    Hs[:-1] += off * s[1:]
+    Hs[1:] += off * s[:-1]
+    return -float(2.0 * np.sum(g * s) + np.sum(s * Hs))
+
+
 def solve_lm(prob: TrajectoryProblem, Q0: np.ndarray, max_iterations: int) -> tuple[np.ndarray, int, bool, float, dict]:
     """Projected Levenberg–Marquardt with banded normal equations; raises the velocity penalty
-    until the bounds hold with the margin. Returns Q, iterations, converged, cost, terms."""
+    until the bounds hold with the margin. Returns Q, iterations, converged, cost, terms.
+
+    Damping (Nielsen's gain-ratio rule, as Stage I): after an accepted step the damping is
+    scaled by max(1/3, 1 − (2ρ − 1)³), ρ = actual / Gauss–Newton-predicted decrease of the
+    (projected) step, so it falls fast where the model is good and stays where it is not;
+    after a rejected one it is multiplied by ν, ν doubling on every further rejection. A fixed
+    ×0.2 / ×8 rule rejected every other step on long trajectories (twice the evaluations).
+    """
     Q = np.clip(Q0, prob.lower, prob.upper)
     cost, terms, H, g, off = prob.evaluate(Q)
-    mu = 1e-4
+    abs_tol = prob.cfg.lambda_goal * prob.goal.m * prob.cfg.abs_tol_m**2
+    mu, nu = 1e-4, 2.0
     it = 0
     converged = False
     while it < max_iterations:
@@ -405,18 +474,24 @@ def solve_lm(prob: TrajectoryProblem, Q0: np.ndarray, max_iterations: int) -> tu
         try:
             step = solveh_banded(_banded(H, off, damp), -g.ravel(), lower=False, check_finite=False)
         except LinAlgError:
-            mu *= 10.0
+            mu *= nu
+            nu *= 2.0
             continue
         Qn = np.clip(Q + step.reshape(Q.shape), prob.lower, prob.upper)
         res = prob.evaluate(Qn)
         cn = res[0]
         if cn < cost:
-            rel = (cost - cn) / max(cost, 1e-300)
+            pred = _model_decrease(H, g, off, Qn - Q)
+            rho = (cost - cn) / pred if pred > 0 else 1.0
+            dec = cost - cn
+            rel = dec / max(cost, 1e-300)
             Q, (cost, terms, H, g, off) = Qn, res
-            mu = max(mu * 0.2, 1e-10)
-            small = rel < prob.cfg.tol or np.max(np.abs(step)) < 1e-7
+            mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3), 1e-10)
+            nu = 2.0
+            small = rel < prob.cfg.tol or dec < abs_tol or np.max(np.abs(step)) < 1e-7
         else:
-            mu *= 8.0
+            mu *= nu
+            nu *= 2.0
             small = mu > 1e6
         if small:
             D = np.abs(np.diff(Q, axis=0)) / prob.cap
@@ -425,7 +500,7 @@ def solve_lm(prob: TrajectoryProblem, Q0: np.ndarray, max_iterations: int) -> tu
                 break
             prob.mu_v *= 10.0
             cost, terms, H, g, off = prob.evaluate(Q)
-            mu = 1e-4
+            mu, nu = 1e-4, 2.0
     return Q, it, converged, cost, terms
 
 
@@ -433,8 +508,13 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
                  q_start: np.ndarray, lower, upper, vlim, cfg: Stage2Config | None = None,
                  spheres: RobotSpheres | None = None, field: PointCloudField | None = None,
                  Q_init: np.ndarray | None = None, ref_indices: np.ndarray | None = None,
-                 raise_on_failure: bool = True, ik_fallback=None, seeds: dict | None = None) -> Stage2Result:
+                 raise_on_failure: bool = True, ik_fallback=None, seeds: dict | None = None,
+                 field_gripper: PointCloudField | None = None) -> Stage2Result:
     """Solve Stage II for targets T_target (T+1, 4, 4) (standoff first) in the planning frame.
+
+    ``field``: the scene (the grasped object's points near the grasp left out);
+    ``field_gripper``: the scene of the gripper's own spheres, ``field`` without the support
+    at the release (default: ``field``).
 
     Raises :class:`NoSolutionFound` (status UNREACHABLE / COLLISION) with the REF indices of
     the failing waypoints in ``details`` unless ``raise_on_failure`` is False.
@@ -451,17 +531,21 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
         raise InputError(f"dt: expected {len(T_target) - 1} positive segment durations, got {dt.shape}")
     prob = TrajectoryProblem(kin=kin, goal=goal, T_target=T_target, dt=dt, lower=np.asarray(lower),
                              upper=np.asarray(upper), vlim=np.asarray(vlim), cfg=cfg,
-                             spheres=spheres, field=field)
+                             spheres=spheres, field=field, field_gripper=field_gripper)
     Q = (warm_start(prob, np.asarray(q_start, dtype=np.float64), ik_fallback, seeds) if Q_init is None
          else np.asarray(Q_init))
     t_warm = time.perf_counter() - t0
     Q, iters, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
-    # collision escalation: raise λ1 while the spheres penetrate the scene or the robot
+    # collision escalation: raise λ1 while the spheres penetrate the scene or the robot (the
+    # paper's λ1 only moves the arm within its self-motion: a 1 mm goal error costs more than a
+    # 3 cm deep contact), with the hinge margin narrowed so the path gives way no further than
+    # it must
     scene, selfd = prob.clearances(Q)
     for factor in cfg.collision_escalation:
         if min(scene, selfd) >= 0.0:
             break
         prob.lambda_collision = cfg.lambda_collision * factor
+        prob.collision_margin = min(cfg.collision_margin, cfg.escalation_margin)
         Q, it2, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
         iters += it2
         scene, selfd = prob.clearances(Q)

@@ -21,6 +21,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to connect to, e.g. a router tcp/host:7447 (env HRT1_ZENOH_CONNECT)")
     p.add_argument("--mode", choices=["peer", "client"], default=None, help="zenoh mode (env HRT1_ZENOH_MODE)")
+    p.add_argument("--scene", default=None, metavar="DIR",
+                   help="a synthetic scene folder (`hrt1 synth`, the console's sample: with truth/): the robot "
+                        "stands in its live placement with its objects, and the head camera sees them as the "
+                        "live frames do (env HRT1_SIM_SCENE; overrides --task, --seed, --table-height, "
+                        "--base-start)")
     p.add_argument("--task", default="box_on_plate", help="synthetic task whose objects stand on the table")
     p.add_argument("--seed", type=int, default=0, help="scene seed")
     p.add_argument("--camera-fps", type=float, default=10.0, help="head camera rate [Hz], 0 = off")
@@ -66,8 +71,9 @@ def run(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    node = SimRobotNode(cfg, zc).start()
-    print(f"sim-robot ready: prefix {cfg.prefix}, listen {list(zc.listen)}, connect {list(zc.connect)}",
+    node = SimRobotNode(cfg, zc, scene=args.scene).start()
+    where = f", scene {node.scene.root}" if node.scene is not None else ""
+    print(f"sim-robot ready: prefix {cfg.prefix}, listen {list(zc.listen)}, connect {list(zc.connect)}{where}",
           flush=True)
     t_end = time.monotonic() + args.duration if args.duration > 0 else None
     try:

@@ -6,10 +6,12 @@ with and without obstacles near the path, and a partly out-of-reach one; fixed b
 compared alone) and, for some, the base chosen by Stage I. Plus the synthetic tasks
 (``hrt1 synth``, pipeline.synth; generated once into ``--synth-dir`` and reused, the same seed
 giving the same files): ``synth-TASK`` tracks the ideal gripper trajectory T_be = T_bc · T_ce of
-the demo at the demo's torso height, in a scene cloud from the depth of the live frames (the
-same world without the demonstrator, whose arm would sit on the path in the demo frames; the
-objects are where the live scene put them), back-projected and moved into the demo base frame
-with the true poses (T_bw^demo · T_wb^live · T_bc^live), fixed base; ``synth-TASK-noisy`` is the same with the
+the demo at the demo's torso height, fixed base, in the scene of that trajectory: the head
+camera's depth of demo frame 0 (its objects where the demo has them: the manipulated object at
+its start, the secondary one where the release puts the object), in the demo base frame, where
+the demonstrator's hand or arm is the nearest surface replaced by the ray-cast depth of the
+world behind it (pipeline.synth's primitives), so the demonstrator is no obstacle. (The live
+frames are not that scene: their objects were moved.) ``synth-TASK-noisy`` is the same with the
 benchmark's noise and outliers added, planned with Stage I. Errors are against the CLEAN
 reference at every REF row (rows a method dropped or skipped get the joint-space interpolation
 of their neighbours). Row keys: case, waypoints, method, status, stage1_s, stage2_s, toppra_s,
@@ -56,7 +58,6 @@ def synth_cases(tasks, seed: int, folder):
     """(case, n, T_clean, T_in, points_b, fixed_base, torso, grasp, release) of synthetic scenes."""
     import os
     import tempfile
-    import warnings
     from pathlib import Path
 
     import numpy as np
@@ -64,7 +65,6 @@ def synth_cases(tasks, seed: int, folder):
     try:
         from pipeline.demo_store import open_demo
         from pipeline.synth import generate, load_truth
-        from pipeline.synth.camera import backproject
     except ImportError as exc:  # pragma: no cover - the synth package is optional here
         print(f"bench plan: synthetic tasks skipped ({exc})", file=sys.stderr)
         return
@@ -81,30 +81,57 @@ def synth_cases(tasks, seed: int, folder):
         T_bc = np.asarray(truth.demo["T_bc"], dtype=np.float64)
         T_be = T_bc[None] @ truth.demo["T_ce"]
         torso = float(truth.info["robot"]["demo"]["torso"])
-        # the scene cloud: the live frames' depth (the same world without the demonstrator, whose
-        # arm would otherwise sit on the path), median over the frames, moved into the demo base
-        # frame through the true world poses of both bases
-        live = open_demo(scene / "live")
-        rob = truth.info["robot"]
-        T_bw = np.linalg.inv(np.asarray(rob["demo"]["T_wb"], dtype=np.float64))
-        T_b_clive = T_bw @ np.asarray(rob["live"]["T_wb"], dtype=np.float64) @ np.asarray(rob["live"]["T_bc"])
-        D = np.stack([live.depth_m(i) for i in range(live.num_frames)]).astype(np.float64)
-        D[D <= 0] = np.nan
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(D, axis=0)
-        ok = np.isfinite(med)
-        P_c = backproject(live.K, np.where(ok, med, 0.0)).reshape(-1, 3)[ok.ravel()]
-        P_b = P_c @ T_b_clive[:3, :3].T + T_b_clive[:3, 3]
-        P_b = P_b[P_b[:, 2] > 0.02]  # the floor is not an obstacle of the arm
-        key = np.floor(P_b / 0.01).astype(np.int64)
-        _, first = np.unique(key, axis=0, return_index=True)
-        P_b = P_b[np.sort(first)]
+        P_b = demo_scene_points(truth, open_demo(scene / "demo"))
         n = len(T_be)
         g, r = truth.grasp_frame, truth.release_frame
         yield f"synth-{task}", n, T_be, T_be, P_b, True, torso, g, r
         Tn, _ = add_noise(T_be, np.random.default_rng([seed, n, len(task)]), protect=(0, g, r))
         yield f"synth-{task}-noisy", n, T_be, Tn, P_b, False, torso, g, r
+
+
+def demo_scene_points(truth, demo, voxel: float = 0.01, grow: int = 2):
+    """The scene of the demo trajectory as the head camera sees it at demo frame 0, without the
+    demonstrator (module docstring), in the demo base frame [m], one point per ``voxel``; the
+    demonstrator's pixels grown by ``grow`` px (the depth noise moves silhouettes a little)."""
+    import cv2
+    import numpy as np
+
+    from pipeline.synth.raycast import RayCaster, intersect_local
+
+    rob = truth.info["robot"]["demo"]
+    D = np.asarray(demo.depth_m(0), dtype=np.float64)
+    H, W = D.shape
+    rc = RayCaster(truth.K, W, H)
+    T_cw = np.linalg.inv(np.asarray(rob["T_wc"], dtype=np.float64))
+    prims = truth.primitives("demo", 0)
+
+    def hits(prim, d):  # ray depths (d_z = 1) of the camera rays d (k, 3) on one primitive
+        T_cp = T_cw @ prim.T_wp
+        R = T_cp[:3, :3]
+        return intersect_local(prim.kind, prim.size, -R.T @ T_cp[:3, 3], d @ R)
+
+    hand = np.zeros((H, W), dtype=bool)
+    for prim in prims:
+        rect = rc.screen_rect(prim, T_cw @ prim.T_wp) if prim.owner == "hand" else None
+        if rect is not None:  # only the pixels the (small) hand primitive can cover
+            u0, u1, v0, v1 = rect
+            hand[v0:v1, u0:u1] |= np.isfinite(hits(prim, rc.dirs[v0:v1, u0:u1].reshape(-1, 3))).reshape(v1 - v0, u1 - u0)
+    hand = cv2.dilate(hand.astype(np.uint8), np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)) > 0
+    z = D.copy()
+    if hand.any():  # behind the demonstrator: the world as ray-cast
+        d = rc.dirs[hand]
+        t = np.full(len(d), np.inf)
+        for prim in prims:
+            if prim.owner != "hand":
+                np.minimum(t, hits(prim, d), out=t)
+        z[hand] = t
+    ok = np.isfinite(z) & (z > 0.2) & (z < 3.0)
+    P_c = rc.dirs[ok] * z[ok][:, None]
+    T_bc = np.asarray(rob["T_bc"], dtype=np.float64)
+    P_b = P_c @ T_bc[:3, :3].T + T_bc[:3, 3]
+    P_b = P_b[P_b[:, 2] > 0.02]  # the floor is not an obstacle of the arm
+    _, first = np.unique(np.floor(P_b / voxel).astype(np.int64), axis=0, return_index=True)
+    return P_b[np.sort(first)]
 
 
 def cases(sizes, quick: bool):

@@ -1,7 +1,9 @@
 """``hrt1 demo``: the main job. Generates the sample synthetic demo + live scene if absent
 (``hrt1 quickstart``), puts it into the console's data dir (demo ``sample``, live frames
-``sample-live``, ground truth for the synthetic scene), starts the simulated Fetch and the
-console, and prints the URL: click through the whole flow without a robot.
+``sample-live``, ground truth for the synthetic scene), starts the simulated Fetch standing in
+that scene's live placement (``hrt1 sim-robot --scene DATA/scenes/sample``: the sample's own
+objects on its table, so the second look after the base move sees them) and the console, and
+prints the URL: click through the whole flow without a robot.
 
 ``--check`` starts everything, verifies it is up (HTTP 200 from the API, the 3D view's port
 answering, the simulated robot connected), prints the summary and exits (0 = all up).
@@ -109,9 +111,11 @@ def run(args) -> int:
     installed = install_sample(args.scene, args.data)
     if installed:
         print("sample installed: " + ", ".join(installed), flush=True)
-    sim = SimRobotProcess("--camera-fps", str(args.camera_fps), prefix=args.robot_prefix,
+    scene = (args.data / "scenes" / SAMPLE).resolve()  # the installed copy: what the console's demos are
+    sim = SimRobotProcess("--camera-fps", str(args.camera_fps), "--scene", str(scene), prefix=args.robot_prefix,
                           port=args.sim_port or None, ready_timeout=60.0)
-    print(f"starting the simulated Fetch on {sim.endpoint} ...", flush=True)
+    print(f"starting the simulated Fetch on {sim.endpoint} in the sample's live placement ({scene}) ...",
+          flush=True)
     sim.start()
     try:
         config = config_from_args(args, robot_connect=(sim.endpoint,), robot=True)
@@ -125,10 +129,10 @@ def run(args) -> int:
             print("the console did not start (is the port free?)", file=sys.stderr)
             return 1
         print_banner(console, config)
-        print(f"  simulated robot: prefix {args.robot_prefix} on {sim.endpoint}; demo '{SAMPLE}', "
-              f"live frames '{SAMPLE}-live'", flush=True)
+        print(f"  simulated robot: prefix {args.robot_prefix} on {sim.endpoint}, in the live placement of "
+              f"{scene}; demo '{SAMPLE}', live frames '{SAMPLE}-live'", flush=True)
         if args.check:
-            return _check(console, config, t_end)
+            return _check(console, config, t_end, scene)
         try:
             while t.is_alive():
                 t.join(0.5)
@@ -147,11 +151,29 @@ def run(args) -> int:
         sim.stop()
 
 
-def _check(console, config, t_end: float) -> int:
+def _in_scene(console, scene: Path) -> bool:
+    """The simulated robot stands where the sample's live frames were taken (its true base pose,
+    which only a simulated robot publishes, is the scene's live base)."""
+    import numpy as np
+
+    r = console.robot.robot
+    gt = r.ground_truth_base() if r is not None and console.robot.connected else None
+    if gt is None:
+        return False
+    T = np.asarray(json.loads((scene / "truth" / "truth.json").read_text())["robot"]["live"]["T_wb"], float)
+    x, y, th = gt.planar
+    return bool(np.hypot(x - T[0, 3], y - T[1, 3]) < 0.01 and abs(np.angle(np.exp(1j * (th - np.arctan2(T[1, 0], T[0, 0]))))) < 0.01)
+
+
+def _check(console, config, t_end: float, scene: Path | None = None) -> int:
     base = f"http://127.0.0.1:{config.port}"
     checks = {"api": False, "demos": False, "viser": False, "robot": False}
+    if scene is not None:
+        checks["scene"] = False
     detail = {}
     while time.monotonic() < t_end and not all(checks.values()):
+        if scene is not None and not checks["scene"]:
+            checks["scene"] = _in_scene(console, scene)
         code, body = _get(f"{base}/api/health")
         checks["api"] = code == 200
         if code == 200:
@@ -172,5 +194,7 @@ def _check(console, config, t_end: float) -> int:
     print("check: " + ", ".join(f"{k} {'OK' if v else 'FAILED'}" for k, v in checks.items()), flush=True)
     h = detail.get("health", {})
     print(f"  API {base}/api/health -> {'200' if checks['api'] else 'no answer'}; 3D view port "
-          f"{h.get('viser_port')}; robot: {h.get('robot')}; demos: {', '.join(detail.get('demos', []))}", flush=True)
+          f"{h.get('viser_port')}; robot: {h.get('robot')}; demos: {', '.join(detail.get('demos', []))}"
+          + (f"; simulated robot {'in' if checks['scene'] else 'NOT in'} the live placement of {scene}"
+             if scene is not None else ""), flush=True)
     return 0 if all(checks.values()) else 1

@@ -1,7 +1,10 @@
 """``hrt1 plan REF.npz --out PLAN.json [--fixed-base] [--method hrt1|ik|paper]``.
 
 REF.npz: ``T_be`` (T, 4, 4) reference gripper poses in the current base frame; optional
-``points_b`` (P, 3), ``q_start`` (7,), ``torso_lift`` [m], ``grasp_index``, ``release_index``.
+``points_b`` (P, 3), ``q_start`` (7,), ``torso_lift`` [m], ``grasp_index``, ``release_index``,
+``frames`` (T,) the frame number of each row (``hrt1 transfer-live`` writes it; rows of a sparse
+reference are that many 0.1 s frames apart) and ``T_ce`` (without ``torso_lift``, the torso is
+inferred from the camera pose T_be · T_ce⁻¹ the reference was built with).
 A plan that cannot be found exits non-zero with the reason; nothing is written then.
 """
 from __future__ import annotations
@@ -41,7 +44,7 @@ def run(args) -> int:
         json.dump(data, f)
     os.replace(tmp, args.out)
     m = result.metrics
-    print(f"plan: {args.method}, {len(result.kept_indices)} waypoints kept of {len(req.T_be)}, "
+    print(f"plan: {args.method}, torso {req.torso_lift:.3f} m, {len(result.kept_indices)} waypoints kept of {len(req.T_be)}, "
           f"E_trans {m.e_trans * 1000:.2f} mm, E_rot {m.e_rot:.4f} rad, "
           f"duration {result.timed.duration:.2f} s -> {args.out}")
     return 0
