@@ -394,7 +394,13 @@ def build_reference(ctx: JobContext, live_key: str, out_name: str) -> dict:
                         f"demo's release (frame {r}): the transfer failed on frames {int(idx[ri]) + 1}.."
                         f"{int(idx[ri + 1]) - 1 if ri + 1 < len(idx) else len(tr['ok']) - 1}, so the object is let "
                         "go where the hand was then; rerun the transfer (another hand source) before executing")
-    torso = float(inp.get("torso", 0.0))
+    if inp.get("torso") is not None:
+        torso = float(inp["torso"])
+    else:  # no robot state: the torso the live camera pose was taken at (its head kinematics fit)
+        from pipeline.planning.reference import torso_from_camera
+
+        fit = torso_from_camera(live.T_bc(0))
+        torso = float(fit[0]) if fit[3] < 2e-3 and fit[4] < 1e-2 else 0.0
     write_npz_atomic(ctx.execution_dir() / out_name, T_be=T_be, demo_index=idx, points_b=points,
                      torso_lift=np.float64(torso), grasp_index=np.int64(-1 if gi is None else gi),
                      release_index=np.int64(-1 if ri is None else ri), blend_weight=traj.weights)

@@ -242,7 +242,7 @@ def test_transfer_live_starts_at_the_grasp_and_keeps_grasp_release_rows():
     tr = transfer_live({"box": _pose(D1), "plate": _pose(D2, flagged=True)}, T_demo, width, ok, T_bc,
                        grasp_frame=10, release_frame=20, manipulated="box", secondary="plate")
     assert tr.frames[0] == 10 and 20 not in tr.frames and tr.grasp_index == 0
-    assert tr.frames[tr.release_index] == 19  # the last ok frame before the failed release frame
+    assert tr.frames[tr.release_index] == 21  # the failed release frame's nearest ok frame (a tie: the later)
     np.testing.assert_allclose(tr.T_be[0], T_bc @ D1 @ T_demo[10], atol=1e-12)
     np.testing.assert_allclose(tr.width, width[tr.frames])
     assert tr.flagged == ("plate",)
@@ -250,7 +250,14 @@ def test_transfer_live_starts_at_the_grasp_and_keeps_grasp_release_rows():
     assert arrays["T_be"].shape == (len(tr.frames), 4, 4) and int(arrays["release_index"]) == tr.release_index
     single = transfer_live({"box": _pose(D1)}, T_demo, width, ok, T_bc, 10, 20, "box")
     np.testing.assert_allclose(single.T_ce, np.einsum("ij,tjk->tik", D1, T_demo[single.frames]), atol=1e-12)
+    frames, gi, ri = select_rows(ok, 5, 20)  # grasp frame 5 failed: frame 4 (the hand closing) stands in
+    assert frames[0] == 4 and gi == 0
+    gap = ok.copy()
+    gap[12:19] = False  # the hand hidden over the placement: not the last frame before the gap (mid-carry)
+    frames, gi, ri = select_rows(gap, 10, 17)
+    assert frames[ri] == 19
+    gap[2:6] = False
     with pytest.raises(InputError, match="grasp frame 5"):
-        select_rows(ok, 5, 20)
+        select_rows(gap, 5, 20)
     with pytest.raises(InputError, match="secondary"):
         transfer_live({"box": _pose(D1)}, T_demo, width, ok, T_bc, 10, 20, "box", "plate")

@@ -22,7 +22,11 @@ pose in ``base_link``.
 
 The trajectory starts at the grasp frame (the first pose is the grasp pose): frames
 ``grasp .. end`` of the demo whose transfer is ok; ``grasp_index`` = 0 and ``release_index`` the
-row of the release frame (or of the last ok frame before it).
+row of the release frame. Where the hand was not seen at an event, the nearest usable frame
+stands in: for the grasp, one of the ``GRASP_LOOKBACK`` frames before it (the hand closes on the
+object there, at the grasp pose: after the grasp frame the object already moves); for the
+release, the ok frame nearest to it (a tie goes to the later one: the hand holds the place pose
+until it has opened). The last ok frame *before* a long gap would open the gripper mid-carry.
 """
 from __future__ import annotations
 
@@ -37,6 +41,7 @@ from ..geometry import check_rigid, slerp_T
 from .types import RelativePose
 
 SIGMA_FRACTION = 0.25  # σ = T / 4 (HRT1 / DITTO)
+GRASP_LOOKBACK = 3  # [frames] a failed grasp-frame pose may be stood in for by one of these before it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,18 +140,22 @@ def select_rows(ok: np.ndarray, grasp_frame: int | None, release_frame: int | No
                              "(run 'hrt1 transfer' again, or set grasp_frame in meta.json)")
         if not 0 <= grasp_frame < F:
             raise InputError(f"grasp frame {grasp_frame} is outside the demo's {F} frames")
-        if not ok[grasp_frame]:
-            raise InputError(f"the gripper pose at the grasp frame {grasp_frame} failed in the transfer: "
-                             "no trajectory can start there")
-        first = grasp_frame
+        near = [f for f in range(grasp_frame, max(grasp_frame - GRASP_LOOKBACK - 1, -1), -1) if ok[f]]
+        if not near:
+            raise InputError(f"the gripper pose at the grasp frame {grasp_frame} (and the {GRASP_LOOKBACK} frames "
+                             "before it) failed in the transfer: no trajectory can start there")
+        first = near[0]
     frames = np.flatnonzero(ok[first:]) + first
     if len(frames) < 2:
         raise InputError(f"fewer than 2 valid gripper poses from frame {first} on ({len(frames)})")
-    grasp_index = int(np.searchsorted(frames, grasp_frame)) if grasp_frame is not None and grasp_frame >= first else 0
+    if start == "grasp":
+        grasp_index = 0
+    else:
+        grasp_index = int(np.searchsorted(frames, grasp_frame)) if grasp_frame is not None and grasp_frame >= first else 0
     release_index = None
     if release_frame is not None and release_frame >= frames[0]:
-        release_index = int(np.searchsorted(frames, release_frame, side="right") - 1)
-        release_index = max(release_index, grasp_index)
+        d = np.abs(frames - release_frame) - 0.5 * (frames >= release_frame)  # a tie goes to the later frame
+        release_index = max(int(np.argmin(d)), grasp_index)
     return frames, grasp_index, release_index
 
 

@@ -77,6 +77,12 @@ def run(args) -> int:
     arrays = traj.npz_arrays()
     if args.torso is not None:
         arrays["torso_lift"] = np.float64(args.torso)
+    else:  # the torso the live camera pose was taken at (a fit of the head's kinematics to T_bc)
+        from pipeline.planning.reference import torso_from_camera
+
+        fit = torso_from_camera(T_bc_live)
+        if fit[3] < 2e-3 and fit[4] < 1e-2:
+            arrays["torso_lift"] = np.float64(fit[0])
     write_npz_atomic(args.out, **arrays)
     summary = {
         "ok": True, "out": str(args.out), "poses": len(traj.T_be), "grasp_index": traj.grasp_index,
