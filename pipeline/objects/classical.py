@@ -142,6 +142,7 @@ def _grabcut(bgr_roi: np.ndarray, labels: np.ndarray, iters: int) -> np.ndarray 
     m = labels.copy()
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:
+        cv2.setRNGSeed(0)  # GrabCut's GMM init draws from OpenCV's global RNG: same input, same mask
         cv2.grabCut(bgr_roi, m, None, bgd, fgd, iters, cv2.GC_INIT_WITH_MASK)
     except cv2.error as exc:  # degenerate colour models
         log.debug("grabCut failed: %s", exc)
