@@ -11,7 +11,8 @@ import pytest
 from pipeline.errors import InputError
 from pipeline.geometry import invert, make_T, rot_z, so3_exp
 from pipeline.synth import SynthConfig, generate, get_task, goal_satisfied, load_truth, plan_scene
-from pipeline.synth.generate import LivePlacement, sample_live_placement
+from pipeline.synth import camera as cam
+from pipeline.synth.generate import LivePlacement, SceneRenderer, sample_live_placement
 from pipeline.synth.motion import FALL_FRAMES, PHASES, WIPE_PHASES
 from pipeline.synth.tasks import support_travel
 
@@ -50,6 +51,33 @@ def test_new_task_plans_reachable_with_its_goal_met_only_at_the_end(plans, task)
     # held from grasp to release; at rest (not moving) before and after
     assert np.allclose(T1[:plan.grasp_frame], T1[0])
     assert np.allclose(T1[plan.release_frame + FALL_FRAMES:], T1[-1])
+
+
+def _visible_keypoints(plan, renderer, i: int) -> int:
+    """How many hand keypoints the head camera sees in demo frame i: inside the image and
+    nothing more than 2 cm in front of them (the definition of truth's hand_kp_visible)."""
+    T_cw = invert(plan.robot["demo"]["T_wc"])
+    kp_c = plan.hand_kp_w[i] @ T_cw[:3, :3].T + T_cw[:3, 3]
+    uv = np.round(cam.project(plan.K, kp_c)).astype(int)
+    depth = renderer.render_demo_exact(i).depth
+    H, W = depth.shape
+    inside = (kp_c[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    u, v = uv[inside, 0], uv[inside, 1]
+    return int(np.count_nonzero(depth[v, u] >= kp_c[inside, 2] - 0.02))
+
+
+@pytest.mark.parametrize("task", NEW_TASKS)
+def test_the_camera_sees_the_hand_around_the_grasp_and_through_the_carry(plans, task):
+    # the demonstrator's forearm must not hide the hand (HaMeR has to find it to transfer the
+    # grasp): at least 6 of the 21 keypoints visible (the ring's far-rim pinch shows ~10)
+    plan = plans[task]
+    renderer = SceneRenderer(plan)
+    g, r = plan.grasp_frame, plan.release_frame
+    frames = [g - 3, g, g + 3, (g + r) // 2, r]
+    seen = {i: _visible_keypoints(plan, renderer, i) for i in frames}
+    assert min(seen.values()) >= 6, seen
+    if task == "ring_on_hook":
+        assert seen[g] >= 8, seen
 
 
 def test_new_tasks_are_registered_with_a_top_grasp():

@@ -122,8 +122,8 @@ class KinectNoise:
         sig = f32(self.sigma0) + f32(self.sigma2) * (zc - f32(0.4)) ** 2
         zn = zc + sig * n
         step = f32(self.disparity_step)
-        dq = np.round(fb / zn / step) * step
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore"):  # zn can be 0 where nothing is seen (zc 1e4: huge noise)
+            dq = np.round(fb / zn / step) * step
             zq = fb / dq
         valid &= np.isfinite(zq) & (zq > 0) & (zq < 65.0)
         mm = np.round(zq * f32(1000.0))

@@ -505,7 +505,8 @@ def plan_scene(task: str, seed: int, config: SynthConfig = SynthConfig()) -> Sce
         motion = plan_motion(config.frames, rng, T_w_o_start=T_w_o1, T_w_o_target=T_w_o1_release,
                              T_o_pinch=inst.manipulated.T_o_pinch, grasp_tilt=inst.grasp_tilt,
                              lift=inst.lift, width=width, open_width=open_width, R_wb=T_wb[:3, :3],
-                             wipe=None if inst.wipe is None else inst.wipe.in_world(T_w_o2), drop=inst.drop)
+                             wipe=None if inst.wipe is None else inst.wipe.in_world(T_w_o2), drop=inst.drop,
+                             retreat_b=inst.retreat_b)
         # camera: look at the middle of the action, a little above the table
         pts = [T_w_o1[:3, 3], T_w_o1_target[:3, 3]] + ([T_w_o2[:3, 3]] if T_w_o2 is not None else [])
         look_w = np.mean(pts, axis=0) + np.array([0.0, 0.0, 0.05])

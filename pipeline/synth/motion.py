@@ -45,6 +45,7 @@ _KEY_FRACTIONS = np.array([0.0, 0.22, 0.31, 0.37, 0.46, 0.67, 0.78, 0.82, 0.87, 
 _KEY_FRACTIONS_WIPE = np.array([0.0, 0.17, 0.24, 0.29, 0.36, 0.50, 0.58, 0.82, 0.86, 0.89, 1.0])
 _WOBBLY = {"approach", "descend", "carry", "retreat"}
 MIN_FRAMES = 12
+RETREAT_B = (0.0, -0.06, 0.08)  # [m] robot frame: up and to the right, the demonstrator's side
 FALL_FRAMES = 2  # a drop of ~0.1 m takes ~0.15 s: one or two frames at 10 fps
 
 
@@ -105,13 +106,16 @@ def _translate_w(d) -> np.ndarray:
 def plan_motion(n_frames: int, rng: np.random.Generator, *, T_w_o_start: np.ndarray,
                 T_w_o_target: np.ndarray, T_o_pinch: np.ndarray, grasp_tilt: float,
                 lift: float, width: float, open_width: float, R_wb: np.ndarray,
-                pregrasp: float = 0.09, wipe: Wipe | None = None, drop: float = 0.0) -> DemoMotion:
+                pregrasp: float = 0.09, wipe: Wipe | None = None, drop: float = 0.0,
+                retreat_b: tuple[float, float, float] = RETREAT_B) -> DemoMotion:
     """Key poses and per-frame pinch poses / apertures / object poses for one demonstration.
 
     ``R_wb``: rotation of the robot base in the world (start / retreat offsets are given in the
     robot's frame: the demonstrator stands at the robot's right). ``wipe``: strokes after the
     place phase (see :class:`Wipe`); None for a plain pick and place. ``drop`` [m]: the object,
-    let go at ``T_w_o_target``, falls this far straight down after the release.
+    let go at ``T_w_o_target``, falls this far straight down after the release. ``retreat_b``:
+    where the hand goes after letting go, in the robot's frame from the target pose backed off
+    6 cm along the approach (default: up and to the right, towards the demonstrator).
     """
     tilt = make_T(so3_exp(np.array([0.0, grasp_tilt, 0.0])))
     T_grasp = T_w_o_start @ T_o_pinch @ tilt
@@ -128,7 +132,7 @@ def plan_motion(n_frames: int, rng: np.random.Generator, *, T_w_o_start: np.ndar
     T_lift[2, 3] = carry_z
     T_above = T_place.copy()
     T_above[2, 3] = carry_z
-    off_ret = R_wb @ np.array([0.0, -0.06, 0.08])
+    off_ret = R_wb @ np.asarray(retreat_b, dtype=np.float64)
     T_retreat = _translate_w(off_ret) @ T_place @ make_T(t=[-0.06, 0.0, 0.0])
     poses = [T_start, T_pre, T_grasp, T_grasp, T_lift, T_above, T_place, T_place, T_place, T_retreat]
     apert = [open_width + 0.01, open_width, open_width, width, width, width, width, width, open_width,

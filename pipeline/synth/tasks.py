@@ -52,7 +52,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import make_T, rot_z, rotation_angle, so3_exp
-from .motion import Wipe
+from .motion import RETREAT_B, Wipe
 from .primitives import Primitive, frame_along
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -219,7 +219,8 @@ def make_ring(rng: np.random.Generator, name: str = "ring") -> SceneObject:
     radius R, tube radius r), centred on the z axis of {o}. Pinched across the tube at the middle
     of the segment on +x_o: closing axis radial (thumb inside), the approach from above tilted
     ``RING_APPROACH_TILT`` outwards so that the thumb and palm lean away from the ring's middle
-    (where a post will be).
+    (where a post will be). The forearm points back over the ring's middle: the sampler turns
+    the ring so that the pinch is on the rim's far side, the forearm towards the demonstrator.
 
     The hole is sized for the thumb: with the ring over a post of radius <= 11 mm the thumb
     (its tip ~17.5 mm inside the tube's inner face, 4 mm more when the hand opens by
@@ -451,6 +452,8 @@ class TaskInstance:
     stacked_start: StackedStart | None = None  # obj1 starts on obj2 (demo and live scenes)
     wipe: WipeStrokes | None = None  # strokes on obj2 between place and release
     drop: float = 0.0  # [m] obj1 is let go this high above T_o2_o1_goal and falls onto it
+    retreat_b: tuple[float, float, float] = RETREAT_B  # [m] the hand's retreat after letting go
+    # (robot frame; motion.plan_motion)
 
     @property
     def start_on_secondary(self) -> bool:
@@ -569,6 +572,16 @@ def _yaw(T: np.ndarray) -> float:
     return float(np.arctan2(T[1, 0], T[0, 0]))
 
 
+# The tasks below pose the demonstrator's hand so that the robot's head camera sees it: the
+# grasp axis turned so that the forearm points back right, towards the demonstrator (who stands
+# at the robot's right; at the robot's left that takes a grasp axis further round), and the hand
+# leaning 12-22 deg about the closing axis (``grasp_tilt``), which turns the forearm further
+# towards the demonstrator and shows the camera the hand from its side. With the grasp axes of
+# the first four tasks and an upright hand, the forearm (and the sleeve behind it) can point
+# along the camera's view of the hand and hide it: no keypoint visible for many frames.
+LEAN = (np.deg2rad(15), np.deg2rad(20))  # [rad] the hand's lean about the closing axis
+
+
 def _sample_box_from_shelf(spec: TaskSpec, rng) -> TaskInstance:
     box, shelf = make_box(rng), make_shelf(rng)
     # the shelf's open front (-y) faces the robot, a little to its left; the box stands on the
@@ -576,17 +589,20 @@ def _sample_box_from_shelf(spec: TaskSpec, rng) -> TaskInstance:
     # table at the shelf's right, the demonstrator's side
     yaw2 = -np.pi / 2 + rng.uniform(-np.deg2rad(15), np.deg2rad(15))
     T2 = _planar_b(rng.uniform(0.66, 0.72), rng.uniform(0.04, 0.10), yaw2)
-    yaw1 = rng.uniform(np.deg2rad(25), np.deg2rad(55))
+    # grasp axis (x) further round on the shelf, at the robot's left, than on the table
+    yaw1 = rng.uniform(np.deg2rad(45), np.deg2rad(70))
     off = [rng.uniform(-0.04, 0.04), rng.uniform(-0.02, 0.0)]
     T_o2_o1 = make_T(rot_z(yaw1 - yaw2), [off[0], off[1], shelf.support_z])
     T1 = T2 @ T_o2_o1
-    dyaw = rng.uniform(-np.deg2rad(25), np.deg2rad(25))
+    dyaw = rng.uniform(np.deg2rad(30), np.deg2rad(55)) - yaw1  # put down at 30-55 deg
     y_f = T2[1, 3] - _extent_y(shelf, yaw2) - _extent_y(box, yaw1 + dyaw) - rng.uniform(0.04, 0.07)
     T_b_final = _planar_b(rng.uniform(0.60, 0.66), y_f, yaw1 + dyaw)
     T_goal = np.linalg.inv(T2) @ T_b_final  # on the table: z = 0 in the shelf's frame
     goal = Goal("displacement", {"T_ref_target": T_goal, "pos_tol": 0.03, "rot_tol": np.deg2rad(15),
                                  "tilt_tol": np.deg2rad(10), "z_tol": 0.015})
-    return TaskInstance(spec.name, box, shelf, T1, T2, T_goal, goal, 0.04, rng.uniform(0.0, np.deg2rad(15)),
+    # leaning a little less than elsewhere: more is often out of the robot's reach on the shelf
+    lean = rng.uniform(LEAN[0] - np.deg2rad(3), LEAN[1] - np.deg2rad(3))
+    return TaskInstance(spec.name, box, shelf, T1, T2, T_goal, goal, 0.04, lean,
                         stacked_start=StackedStart(T_o2_o1))
 
 
@@ -594,7 +610,10 @@ def _sample_bread_in_toaster(spec: TaskSpec, rng) -> TaskInstance:
     bread = make_bread(rng)
     toaster = make_toaster(rng, bread)
     yaw1 = rng.uniform(np.deg2rad(25), np.deg2rad(55))
-    yaw2 = rng.uniform(-np.pi / 2, np.pi / 2)  # the slot's direction (symmetric under a half turn)
+    # the slot's direction at 35-70 deg, either way round (the toaster is symmetric under a half
+    # turn): the hand holding the slice across it points back right (a slot at any angle could
+    # turn the forearm towards the camera for the whole place)
+    yaw2 = rng.uniform(np.deg2rad(35), np.deg2rad(70)) - (np.pi if rng.uniform() < 0.5 else 0.0)
     T1, T2 = _place_pair(rng, bread, toaster, yaw1, yaw2)
     # the slice's x axis goes across the slot: of the two aligned yaws, the nearer to the start
     rel = _yaw(T1) - yaw2
@@ -606,34 +625,44 @@ def _sample_bread_in_toaster(spec: TaskSpec, rng) -> TaskInstance:
                            "z_min": -0.005, "z_max": 0.01, "tilt_tol": np.deg2rad(10),
                            "yaw_tol": np.deg2rad(10), "yaw_period": np.pi})
     return TaskInstance(spec.name, bread, toaster, T1, T2, T_goal, goal, toaster.height + 0.03,
-                        rng.uniform(0.0, np.deg2rad(10)))
+                        rng.uniform(*LEAN))
 
 
 def _sample_ring_on_hook(spec: TaskSpec, rng) -> TaskInstance:
     ring, hook = make_ring(rng), make_hook(rng)
-    # pinched on its front right (closing forward, thumb inside): the hand, retreating up and to
-    # the right, moves away from the post
-    yaw1 = rng.uniform(-np.deg2rad(40), -np.deg2rad(5))
+    # pinched on its far rim, front left (closing forward left, thumb inside): the forearm, over
+    # the ring's middle, points back right. (Pinched on the front right, the forearm pointed at
+    # the camera and hid the hand from before the grasp to the lift.) Both objects a little
+    # nearer than in the other tasks: with the lean, the carry over the post is often out of
+    # the robot's reach further away.
+    yaw1 = rng.uniform(np.deg2rad(30), np.deg2rad(50))
     yaw2 = rng.uniform(-np.deg2rad(20), np.deg2rad(20))
-    T1, T2 = _place_pair(rng, ring, hook, yaw1, yaw2)
-    # dropped over the post: resting on the base plate, nearly centred on the post
-    T_goal = _final_in_o2(T1, T2, hook.support_z, rng.uniform(-0.004, 0.004, 2),
-                          rng.uniform(-np.deg2rad(20), np.deg2rad(20)))
+    T1, T2 = _place_pair(rng, ring, hook, yaw1, yaw2, x1=(0.58, 0.64), x2=(0.60, 0.66))
+    # dropped over the post: resting on the base plate, nearly centred on the post, a little
+    # towards the hand (the thumb inside the ring, and the curled fingers, stay off the post)
+    off = np.array([rng.uniform(0.003, 0.008), rng.uniform(-0.003, 0.003)])
+    dyaw = rng.uniform(0.0, np.deg2rad(20))  # turned to the left, the way the hand goes
+    a = yaw1 + dyaw - yaw2  # the ring's x axis (towards the pinch) in the hook's frame
+    T_goal = _final_in_o2(T1, T2, hook.support_z, rot_z(a)[:2, :2] @ off, dyaw)
     margin = 0.003
     goal = Goal("around", {"radius": ring.dims["inner_radius"] - hook.dims["post_radius"] - margin,
                            "z_min": hook.support_z - 0.005,
                            "z_max": hook.dims["post_top"] - ring.height, "tilt_tol": np.deg2rad(20)})
     # let go once well over the post (lower, the fingers would touch it): it drops onto the base
     drop = max(0.0, hook.dims["post_top"] - RING_RELEASE_DEPTH - hook.support_z)
-    # lift: the ring's bottom clears the post's top by 3 cm
+    # lift: the ring's bottom clears the post's top by 3 cm; the hand lets go and rises straight
+    # up off the post (to the right, the thumb in the ring would sweep into it)
     return TaskInstance(spec.name, ring, hook, T1, T2, T_goal, goal, hook.height + 0.03,
-                        rng.uniform(0.0, np.deg2rad(10)), drop=drop)
+                        rng.uniform(*LEAN), drop=drop, retreat_b=(0.0, 0.0, 0.08))
 
 
 def _sample_wipe_plate(spec: TaskSpec, rng) -> TaskInstance:
     towel, plate, T1, T2 = _sample_dual(spec, rng, make_towel, make_plate)
     off = rng.uniform(-0.01, 0.01, 2)
-    T_goal = _final_in_o2(T1, T2, plate.support_z, off, rng.uniform(-np.deg2rad(20), np.deg2rad(20)))
+    # put down with its grasp axis at 35-70 deg: over the plate, at the robot's left, the hand
+    # points back right (less far round, the forearm could hide the hand through the wipe)
+    dyaw = rng.uniform(np.deg2rad(35), np.deg2rad(70)) - _yaw(T1)
+    T_goal = _final_in_o2(T1, T2, plate.support_z, off, dyaw)
     # strokes mostly across the robot's view (its y axis), given in the plate's frame
     a = rng.uniform(np.deg2rad(60), np.deg2rad(120)) - _yaw(T2)
     wipe = WipeStrokes((float(np.cos(a)), float(np.sin(a))), float(rng.uniform(0.05, 0.07)),
@@ -644,8 +673,9 @@ def _sample_wipe_plate(spec: TaskSpec, rng) -> TaskInstance:
                            # the nominal travel; a planned scene stores its demo's measured one
                            "wipe_travel": 2.0 * wipe.strokes * wipe.length, "wipe_min_fraction": 0.6,
                            "wipe_radius": plate.dims["radius"]})
-    return TaskInstance(spec.name, towel, plate, T1, T2, T_goal, goal, 0.06, rng.uniform(0.0, np.deg2rad(15)),
-                        wipe=wipe)
+    # leaning a little more than elsewhere: the camera sees the hand low over the plate
+    lean = rng.uniform(LEAN[0] + np.deg2rad(2), LEAN[1] + np.deg2rad(2))
+    return TaskInstance(spec.name, towel, plate, T1, T2, T_goal, goal, 0.06, lean, wipe=wipe)
 
 
 _SAMPLERS = {
