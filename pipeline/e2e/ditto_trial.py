@@ -61,6 +61,6 @@ def ditto_reference_b(prep, lk):
         ri = int(np.searchsorted(frames, r))
     if len(T_be) < 2:
         raise InputError("ditto: fewer than 2 waypoints in the object track")
-    info = {"candidates": int(len(cands.T)), "grasp_offset_m": float(np.linalg.norm(G[:3, 3] - T_ref[:3, 3])),
+    info = {"candidates": len(cands.T), "grasp_offset_m": float(np.linalg.norm(G[:3, 3] - T_ref[:3, 3])),
             "grasp_width_m": float(cands.width[k]), "track": track.summary()}
     return T_be, 0, ri, frames, info

@@ -64,7 +64,7 @@ def timing_lines(summary: dict) -> list[str]:
 
 def _grid(head, rows) -> list[str]:
     w = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
-    fmt = lambda r: "| " + " | ".join(str(c).ljust(w[i]) for i, c in enumerate(r)) + " |"  # noqa: E731
+    fmt = lambda r: "| " + " | ".join(str(c).ljust(w[i]) for i, c in enumerate(r)) + " |"
     return [fmt(head), "|" + "|".join("-" * (x + 2) for x in w) + "|"] + [fmt(r) for r in rows]
 
 
@@ -89,20 +89,21 @@ def checks_lines(summary: dict) -> list[str]:
 
 def write_markdown(result: dict, out: Path, plots: dict[str, str]) -> Path:
     s = result["summary"]
-    lines = ["# End-to-end benchmark (`hrt1 bench e2e`)", "",
-             f"Tasks: {', '.join(s['config']['tasks'])}; {s['config']['placements']} placements each; "
-             f"total {s['total_s']:.0f} s on this machine.", "",
-             "Methods:"] + [f"- **{NAMES.get(m, m)}** (`{m}`): {METHOD_HELP[m]}" for m in s["methods"]] + [
-             "", "## Grasp success and task completion (the paper's table layout)", ""] + table_lines(s) + [
-             "", f"Paper (16 tasks x 3 placements, real Fetch): HRT1 {s['paper']['hrt1']['grasp']} grasp, "
-                 f"{s['paper']['hrt1']['task']} task; DITTO {s['paper']['ditto']['grasp']} grasp, "
-                 f"{s['paper']['ditto']['task']} task.", "",
-             "## Tracking error (E_rot, E_trans: RMSE per trial, mean over executed trials)", ""] + tracking_lines(s) + [
-             "", f"Paper: {s['paper']['hrt1']['e_rot']} rad / {s['paper']['hrt1']['e_trans'] * 1000:.1f} mm "
-                 "(real robot).", "", "## Time per stage (median seconds per trial)", ""] + timing_lines(s) + [
-             "", "live_side = alignment of all objects + Stage I + (second alignment) + Stage II + TOPP-RA; "
-                 f"paper: {s['paper']['hrt1']['live_side_s']}.", "", "## Targets", ""] + checks_lines(s) + [
-             "", "## Stops and failures", ""] + failure_lines(result["rows"]) + [""]
+    p = s["paper"]
+    intro = (f"Tasks: {', '.join(s['config']['tasks'])}; {s['config']['placements']} placements each; "
+             f"total {s['total_s']:.0f} s on this machine.")
+    paper_table = (f"Paper (16 tasks x 3 placements, real Fetch): HRT1 {p['hrt1']['grasp']} grasp, "
+                   f"{p['hrt1']['task']} task; DITTO {p['ditto']['grasp']} grasp, {p['ditto']['task']} task.")
+    paper_track = f"Paper: {p['hrt1']['e_rot']} rad / {p['hrt1']['e_trans'] * 1000:.1f} mm (real robot)."
+    live = ("live_side = alignment of all objects + Stage I + (second alignment) + Stage II + TOPP-RA; "
+            f"paper: {p['hrt1']['live_side_s']}.")
+    lines = ["# End-to-end benchmark (`hrt1 bench e2e`)", "", intro, "", "Methods:"]
+    lines += [f"- **{NAMES.get(m, m)}** (`{m}`): {METHOD_HELP[m]}" for m in s["methods"]]
+    lines += ["", "## Grasp success and task completion (the paper's table layout)", ""] + table_lines(s)
+    lines += ["", paper_table, "", "## Tracking error (E_rot, E_trans: RMSE per trial, mean over executed trials)", ""]
+    lines += tracking_lines(s) + ["", paper_track, "", "## Time per stage (median seconds per trial)", ""]
+    lines += timing_lines(s) + ["", live, "", "## Targets", ""] + checks_lines(s)
+    lines += ["", "## Stops and failures", ""] + failure_lines(result["rows"]) + [""]
     for title, path in plots.items():
         lines += [f"## {title}", "", f"![{title}]({Path(path).name})", ""]
     out = Path(out)
@@ -159,12 +160,12 @@ def trajectory_png(row: dict, path: Path) -> Path:
     W, H, left, top, ph = 900, 560, 70, 40, 150
     img = np.full((H, W, 3), 255, np.uint8)
     t0, t1 = float(t[0]), float(t[-1])
-    sx = lambda x: int(left + (W - left - 20) * (x - t0) / max(t1 - t0, 1e-9))  # noqa: E731
+    sx = lambda x: int(left + (W - left - 20) * (x - t0) / max(t1 - t0, 1e-9))
     for k, axis in enumerate("xyz"):
         y0 = top + k * (ph + 20)
         vals = np.concatenate([T[:, k, 3], ref[ok, k, 3]])
         lo, hi = float(vals.min()) - 0.01, float(vals.max()) + 0.01
-        sy = lambda v: int(y0 + ph * (1 - (v - lo) / (hi - lo)))  # noqa: E731,B023
+        sy = lambda v: int(y0 + ph * (1 - (v - lo) / (hi - lo)))  # noqa: B023
         cv2.rectangle(img, (left, y0), (W - 20, y0 + ph), (210, 210, 210), 1)
         cv2.putText(img, f"{axis} [m]", (8, y0 + ph // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (40, 40, 40), 1, cv2.LINE_AA)
         cv2.putText(img, f"{hi:.2f}", (left - 48, y0 + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (90, 90, 90), 1, cv2.LINE_AA)

@@ -56,7 +56,7 @@ def run_benchmark(cfg: E2EConfig, workdir: Path, progress: Callable[[dict], None
                         progress(row)
             continue
         demos[task] = {"ok": True, "seconds": prep.seconds, "hands_valid": prep.hands_valid,
-                       "transfer_ok": int(prep.ok.sum()), "frames": int(len(prep.ok)),
+                       "transfer_ok": int(prep.ok.sum()), "frames": len(prep.ok),
                        "wall_s": time.perf_counter() - t0}
         for seed in seeds:
             pl = sample_placement(prep.plan, seed, cfg.start_back, cfg.start_turn)

@@ -156,8 +156,8 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             raise TrialStop("failed", stage, str(exc)) from None
         sec["stage2"] = float(p2.seconds.get("stage2", 0.0))
         sec["toppra"] = float(p2.seconds.get("toppra", 0.0))
-        row["plan"] = {"waypoints": int(len(p2.q_waypoints)), "kept": int(len(p2.kept_indices)),
-                       "reference_rows": int(len(T_be2)), "status": p2.stage2.status.value,
+        row["plan"] = {"waypoints": len(p2.q_waypoints), "kept": len(p2.kept_indices),
+                       "reference_rows": len(T_be2), "status": p2.stage2.status.value,
                        "metrics": p2.metrics.to_dict()}
         ok, why = _checks(p2, collision=method != "ditto")
         if not ok:

@@ -20,24 +20,26 @@ from ..errors import BridgeError
 log = logging.getLogger(__name__)
 
 
-def _child(conn, task: str, seed: int, table_height: float, width: int, height: int, shm_name: str) -> None:
+def _task_camera(task: str, seed: int, table_height: float, width: int, height: int):
     from .scene import SimWorld, SynthCamera
 
-    world = SimWorld.from_task(task, seed, table_height)
-    cam = SynthCamera(world, width, height, seed)
+    return SynthCamera(SimWorld.from_task(task, seed, table_height), width, height, seed)
+
+
+def _serve(conn, make_camera, args: tuple, shm_name: str) -> None:
+    """Child process: build the camera with ``make_camera(*args)``, then render each (T_wc, poses)
+    it is sent into the shared memory, answering "done"; ``None`` ends it."""
+    cam = make_camera(*args)
     shm = shared_memory.SharedMemory(name=shm_name)
+    rgb = np.ndarray((cam.height, cam.width, 3), np.uint8, shm.buf, 0)
+    depth = np.ndarray((cam.height, cam.width), np.uint16, shm.buf, rgb.nbytes)
     try:
-        rgb = np.ndarray((cam.height, cam.width, 3), np.uint8, shm.buf, 0)
-        depth = np.ndarray((cam.height, cam.width), np.uint16, shm.buf, rgb.nbytes)
         conn.send(("ready", cam.K))
         while True:
             msg = conn.recv()
             if msg is None:
                 break
-            T_wc, poses = msg
-            c, d = cam.render(T_wc, poses)
-            rgb[...] = c
-            depth[...] = d
+            rgb[...], depth[...] = cam.render(*msg)
             conn.send("done")
     except (EOFError, KeyboardInterrupt):
         pass
@@ -46,23 +48,25 @@ def _child(conn, task: str, seed: int, table_height: float, width: int, height: 
         shm.close()
 
 
-class CameraWorker:
-    def __init__(self, task: str, seed: int, table_height: float, width: int = 640, height: int = 480,
+class ProcessCamera:
+    """A :class:`~robot_bridge.sim.scene.CameraSource` rendered by ``make_camera(*args)`` (a
+    picklable, module-level factory) in a spawned child process; frames come back through
+    shared memory."""
+
+    def __init__(self, make_camera, args: tuple, width: int, height: int, name: str = "sim-camera",
                  start_timeout: float = 60.0):
         self.width, self.height = int(width), int(height)
-        nbytes = self.width * self.height * 5
-        self._shm = shared_memory.SharedMemory(create=True, size=nbytes)
+        self._shm = shared_memory.SharedMemory(create=True, size=self.width * self.height * 5)
         self._rgb = np.ndarray((self.height, self.width, 3), np.uint8, self._shm.buf, 0)
         self._depth = np.ndarray((self.height, self.width), np.uint16, self._shm.buf, self._rgb.nbytes)
         ctx = mp.get_context("spawn")  # never fork a process that runs zenoh threads
         self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=_child, args=(child_conn, task, seed, table_height, self.width,
-                                                      self.height, self._shm.name), daemon=True,
-                                 name="sim-camera")
+        self._proc = ctx.Process(target=_serve, args=(child_conn, make_camera, tuple(args), self._shm.name),
+                                 daemon=True, name=name)
         self._proc.start()
         if not self._conn.poll(start_timeout):
             self.close()
-            raise BridgeError(f"the camera worker did not start within {start_timeout:.0f} s")
+            raise BridgeError(f"the camera worker ({name}) did not start within {start_timeout:.0f} s")
         _tag, K = self._conn.recv()
         self.K = np.asarray(K)
 
@@ -89,3 +93,12 @@ class CameraWorker:
                 self._shm.unlink()
             except (FileNotFoundError, BufferError):
                 pass
+
+
+class CameraWorker(ProcessCamera):
+    """The task scene's camera (world rebuilt in the child from task, seed and table height)."""
+
+    def __init__(self, task: str, seed: int, table_height: float, width: int = 640, height: int = 480,
+                 start_timeout: float = 60.0):
+        super().__init__(_task_camera, (task, seed, table_height, int(width), int(height)), width, height,
+                         "sim-camera", start_timeout)

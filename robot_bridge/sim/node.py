@@ -24,7 +24,6 @@ import collections
 import dataclasses
 import json
 import logging
-import multiprocessing as mp
 import os
 import queue
 import struct
@@ -100,7 +99,7 @@ class SimRobotNode:
         if cfg.camera_fps <= 0 and camera in ("auto", "thread"):
             camera = None
         elif self.scene is not None and camera == "auto":
-            camera = SceneCameraWorker(self.scene.plan)
+            camera = scene_camera_worker(self.scene.plan)
         elif self.scene is not None and camera == "thread":
             camera = SceneCamera(self.scene.plan)
         elif camera == "auto":  # rendered in a child process: the robot's GIL stays free
@@ -488,73 +487,17 @@ class SceneCamera:
         return fr.rgb, fr.depth_mm
 
 
-def _scene_camera_child(conn, plan, shm_name: str) -> None:
-    from multiprocessing import shared_memory
-
-    cam = SceneCamera(plan)
-    shm = shared_memory.SharedMemory(name=shm_name)
-    rgb = np.ndarray((cam.height, cam.width, 3), np.uint8, shm.buf, 0)
-    depth = np.ndarray((cam.height, cam.width), np.uint16, shm.buf, rgb.nbytes)
-    try:
-        conn.send(("ready", cam.K))
-        while True:
-            msg = conn.recv()
-            if msg is None:
-                break
-            rgb[...], depth[...] = cam.render(*msg)
-            conn.send("done")
-    except (EOFError, KeyboardInterrupt):
-        pass
-    finally:
-        del rgb, depth
-        shm.close()
+def _scene_camera(plan):
+    return SceneCamera(plan)
 
 
-class SceneCameraWorker:
-    """:class:`SceneCamera` in a spawned child process (as :class:`.camera_worker.CameraWorker`
-    does for the task scene): ray casting never holds the robot's GIL."""
+def scene_camera_worker(plan, start_timeout: float = 60.0):
+    """:class:`SceneCamera` in a spawned child process (:class:`.camera_worker.ProcessCamera`):
+    ray casting never holds the robot's GIL. The plan travels pickled (~15 MB, milliseconds):
+    rebuilding it in the child would take seconds."""
+    from pipeline.synth import camera as cam
 
-    def __init__(self, plan, start_timeout: float = 60.0):
-        from multiprocessing import shared_memory
+    from .camera_worker import ProcessCamera
 
-        from pipeline.synth import camera as cam
+    return ProcessCamera(_scene_camera, (plan,), cam.WIDTH, cam.HEIGHT, "sim-scene-camera", start_timeout)
 
-        self.width, self.height = cam.WIDTH, cam.HEIGHT
-        self._shm = shared_memory.SharedMemory(create=True, size=self.width * self.height * 5)
-        self._rgb = np.ndarray((self.height, self.width, 3), np.uint8, self._shm.buf, 0)
-        self._depth = np.ndarray((self.height, self.width), np.uint16, self._shm.buf, self._rgb.nbytes)
-        ctx = mp.get_context("spawn")  # never fork a process that runs zenoh threads
-        self._conn, child = ctx.Pipe()
-        # the plan travels pickled (~15 MB, milliseconds): rebuilding it in the child would take seconds
-        self._proc = ctx.Process(target=_scene_camera_child, args=(child, plan, self._shm.name), daemon=True,
-                                 name="sim-scene-camera")
-        self._proc.start()
-        if not self._conn.poll(start_timeout):
-            self.close()
-            raise BridgeError(f"the scene camera worker did not start within {start_timeout:.0f} s")
-        _tag, K = self._conn.recv()
-        self.K = np.asarray(K)
-
-    def render(self, T_wc: np.ndarray, object_poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        self._conn.send((np.asarray(T_wc), object_poses))
-        if not self._conn.poll(10.0) or self._conn.recv() != "done":
-            raise BridgeError("the scene camera worker did not answer within 10 s")
-        return self._rgb.copy(), self._depth.copy()
-
-    def close(self) -> None:
-        try:
-            if self._proc.is_alive():
-                self._conn.send(None)
-                self._proc.join(timeout=2.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(timeout=2.0)
-        except (OSError, ValueError, BrokenPipeError):
-            pass
-        finally:
-            self._rgb = self._depth = None
-            try:
-                self._shm.close()
-                self._shm.unlink()
-            except (FileNotFoundError, BufferError):
-                pass

@@ -53,11 +53,11 @@ def config_from_args(args):
 
 
 def run_bench_e2e(args) -> list[dict]:
+    import logging
+
     from pipeline.e2e import report
     from pipeline.e2e.run import run_benchmark
     from pipeline.synth import get_task
-
-    import logging
 
     for name in ("toppra", "robot_bridge.sim", "pipeline.planning"):  # per-piece chatter of 100s of trials
         logging.getLogger(name).setLevel(logging.WARNING)
