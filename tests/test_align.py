@@ -142,8 +142,9 @@ def test_score_flags_weak_evidence_and_passes_strong_evidence():
     cfg = ScoreConfig()
     strong = score_pose(_stats(), cfg)
     assert strong >= cfg.flag_below
-    for weak in (_stats(unique_demo_inliers=6, agree_frac=0.0, icp_fitness=0.1),
-                 _stats(rival_ratio=1.0, agree_frac=0.1, unique_demo_inliers=8, feat_rms=0.006)):
+    for weak in (_stats(unique_demo_inliers=6, agree_frac=0.0, icp_fitness=0.1, feat_rms=0.005),
+                 _stats(agree_frac=0.1, unique_demo_inliers=8, feat_rms=0.006, free_space=0.15),
+                 _stats(free_space=0.3)):  # the pose puts the object where the live camera sees through
         assert score_pose(weak, cfg) < cfg.flag_below
     # more agreeing evidence never lowers the score
     assert score_pose(_stats(agree_frac=1.0), cfg) >= score_pose(_stats(agree_frac=0.3), cfg)

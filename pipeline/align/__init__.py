@@ -5,6 +5,7 @@ demo gripper trajectory to the live robot (HRT1 §IV-C).
 - :mod:`.features`: masked SIFT features lifted to 3D, masked clouds
 - :mod:`.ransac`: Kabsch and RANSAC on 3D-3D matches
 - :mod:`.icp`: anchored point-to-plane ICP
+- :mod:`.evidence`: free-space violations of a pose, rotational symmetry (slippage) of a cloud
 - :mod:`.score`: the calibrated score and the flag
 - :mod:`.relative_pose`: :func:`relative_pose` (the default estimator), the
   :class:`PoseEstimator` protocol and the :data:`ESTIMATORS` registry

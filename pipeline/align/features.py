@@ -19,6 +19,7 @@ No learned weights: OpenCV's SIFT (Lowe 2004) is patent-free since 4.4.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -42,6 +43,9 @@ class FeatureConfig:
     max_depth: float = 5.0  # [m]
     cloud_stride: int = 2  # [px] pixel grid of the cloud
     min_mask_px: int = 30  # [px] a smaller mask counts as "not visible"
+    match_scale: bool = True  # detect demo and live features at matched object sizes (matched_scales)
+    match_ratio: float = 2.0  # ... when one set's median mask area is at least this many times the other's
+    min_scale: float = 0.35  # smallest detector scale matched_scales may choose
 
     def __post_init__(self):
         if self.detector not in ("sift", "orb"):
@@ -102,9 +106,38 @@ def _to_ref(p: np.ndarray, T_ref_c: np.ndarray | None) -> np.ndarray:
     return p @ T_ref_c[:3, :3].T + T_ref_c[:3, 3]
 
 
+def detector_scale(mask_px: float, cfg: FeatureConfig) -> float:
+    """The image scale at which features of an object covering ``mask_px`` pixels are detected:
+    2 below ``upscale_below`` px, ``large_scale`` above ``downscale_above``, else 1."""
+    return 2.0 if mask_px < cfg.upscale_below else (cfg.large_scale if mask_px > cfg.downscale_above else 1.0)
+
+
+def matched_scales(demo_px: Sequence[int], live_px: Sequence[int], cfg: FeatureConfig) -> tuple[list[float], list[float]]:
+    """Detector scales that show the object at the same size in both sets.
+
+    Both sets are brought to the resolution of the one that sees the object smaller (median
+    mask area A = min(A_demo, A_live)), then scaled as :func:`detector_scale` scales an object
+    of area A: every frame of a set with median area A_set gets s = detector_scale(A) · √(A / A_set)
+    (the set's median, not the frame's own area: a hand covering half the object does not make
+    it smaller), when the areas differ by ``match_ratio`` or more. Features from
+    the close view then come from the image detail the far view also has: at its own scale
+    the close view's strongest keypoints are fine texture that the far view blurs away (an
+    object at 1.3 m against 0.8 m in the demo covers ~2.6x fewer pixels)."""
+    med = [float(np.median([a for a in px if a >= cfg.min_mask_px] or [0])) for px in (demo_px, live_px)]
+    A = min(med)
+    # similar sizes (the same distance, another side or a hand in front): each set on its own
+    if not cfg.match_scale or A <= 0 or max(med) < cfg.match_ratio * A:
+        return [detector_scale(a, cfg) for a in demo_px], [detector_scale(a, cfg) for a in live_px]
+    base = detector_scale(A, cfg)
+    s_d, s_l = (float(np.clip(base * np.sqrt(A / m), cfg.min_scale, 2.0)) for m in med)
+    return [s_d] * len(demo_px), [s_l] * len(live_px)
+
+
 def extract(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray,
-            T_ref_c: np.ndarray | None = None, cfg: FeatureConfig = FeatureConfig()) -> FrameFeatures:
-    """Features and cloud of the masked object in one frame (module docstring).
+            T_ref_c: np.ndarray | None = None, cfg: FeatureConfig = FeatureConfig(), *,
+            scale: float | None = None) -> FrameFeatures:
+    """Features and cloud of the masked object in one frame (module docstring), detected at image
+    scale ``scale`` (None: :func:`detector_scale` of the mask's area).
 
     An empty (or tiny) mask gives empty features; the caller decides what that means.
     """
@@ -138,10 +171,12 @@ def extract(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, K: np.ndarra
     cloud = _to_ref(cloud, T_ref_c)
     # the features
     gray = cv2.cvtColor(np.ascontiguousarray(rgb[v0:v1, u0:u1]), cv2.COLOR_RGB2GRAY)
-    scale = 2.0 if mask_px < cfg.upscale_below else (cfg.large_scale if mask_px > cfg.downscale_above else 1.0)
+    scale = detector_scale(mask_px, cfg) if scale is None else float(scale)
     det_mask = inner.astype(np.uint8) * 255
     if scale != 1.0:
-        gray = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+        # area averaging when shrinking: the detail a far view blurs away, not aliased noise
+        gray = cv2.resize(gray, None, fx=scale, fy=scale,
+                          interpolation=cv2.INTER_LINEAR if scale > 1.0 else cv2.INTER_AREA)
         det_mask = cv2.resize(det_mask, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     kps, desc = _detector(cfg).detectAndCompute(gray, det_mask)
     n_kp = len(kps)
@@ -158,25 +193,75 @@ def extract(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, K: np.ndarra
 
 
 def _window_depth(depth: np.ndarray, good: np.ndarray, pts: np.ndarray, cfg: FeatureConfig):
-    """Median valid depth in a (2w+1)² window around each point, and whether it is usable."""
+    """Depth at each point from a plane fitted to the valid depths of its (2w+1)² window, and
+    whether it is usable.
+
+    Per point, least squares z ≈ a + b·du + c·dv over the valid window pixels (offsets du, dv
+    from the rounded pixel), evaluated at the point's sub-pixel position. Usable when enough of
+    the window is valid and no depth deviates from the plane by more than
+    ``max_depth_spread`` / 2 + 3 σ_z(z) (a depth edge). A plane, not the window's spread: on a
+    surface seen at a grazing angle (a plate 1.4 m away) the depth changes by ~1 cm per pixel
+    without any edge, and a spread test rejected nine features in ten there."""
     H, W = depth.shape
     w = cfg.depth_window
     iu = np.clip(np.round(pts[:, 0]).astype(int), 0, W - 1)
     iv = np.clip(np.round(pts[:, 1]).astype(int), 0, H - 1)
     offs = np.arange(-w, w + 1)
     du, dv = np.meshgrid(offs, offs)
-    uu = np.clip(iu[:, None] + du.ravel()[None], 0, W - 1)
-    vv = np.clip(iv[:, None] + dv.ravel()[None], 0, H - 1)
-    d = depth[vv, uu]
+    du, dv = du.ravel().astype(np.float64), dv.ravel().astype(np.float64)
+    uu = np.clip(iu[:, None] + du[None].astype(int), 0, W - 1)
+    vv = np.clip(iv[:, None] + dv[None].astype(int), 0, H - 1)
+    d = depth[vv, uu].astype(np.float64)
     g = good[vv, uu]
-    d = np.where(g, d, np.nan)
     n_valid = g.sum(1)
-    with np.errstate(all="ignore"):
-        med = np.nanmedian(np.where(n_valid[:, None] > 0, d, 0.0), axis=1)
-        spread = np.nanmax(np.where(n_valid[:, None] > 0, d, 0.0), axis=1) - np.nanmin(
-            np.where(n_valid[:, None] > 0, d, 0.0), axis=1)
-    ok = (n_valid >= max(3, (2 * w + 1) ** 2 // 3)) & good[iv, iu] & (spread <= cfg.max_depth_spread)
-    return med, ok
+    X = np.stack([np.ones_like(du), du, dv], 1)  # (m, 3)
+    gw = g.astype(np.float64)
+    A = np.einsum("nm,mi,mj->nij", gw, X, X) + 1e-9 * np.eye(3)
+    b = np.einsum("nm,mi,nm->ni", gw, X, d)
+    theta = np.linalg.solve(A, b[..., None])[..., 0]  # (n, 3)
+    r = np.where(g, d - theta @ X.T, 0.0)
+    off = pts - np.stack([iu, iv], 1)
+    z = theta[:, 0] + theta[:, 1] * off[:, 0] + theta[:, 2] * off[:, 1]
+    tol = 0.5 * cfg.max_depth_spread + 3.0 * (0.0012 + 0.0019 * (z - 0.4) ** 2)
+    ok = (n_valid >= max(6, (2 * w + 1) ** 2 // 3)) & good[iv, iu] & (np.abs(r).max(1) <= tol) & (z > cfg.min_depth)
+    return z, ok
+
+
+def static_support(clouds: Sequence[np.ndarray], voxel: float, min_frac: float,
+                   min_frames: int = 4) -> Callable[[np.ndarray], np.ndarray]:
+    """A test of which points (n, 3) lie where the set's frames agree on a surface.
+
+    The object is static within a set while a demonstrator's hand moves: a voxel (edge
+    ``voxel`` [m]) that holds cloud points of at least k = max(2, ⌈``min_frac`` · F⌉) of the F
+    frames with points is the object's; one that only a frame or two fill is a hand (or a mask
+    that bled onto it) passing by. With fewer than ``min_frames`` such frames every point passes."""
+    F = sum(1 for c in clouds if len(c))
+    if F < min_frames:
+        return lambda p: np.ones(len(p), bool)
+    uniq, counts = np.unique(np.concatenate([np.unique(voxel_keys(c, voxel)) for c in clouds if len(c)]),
+                             return_counts=True)
+    need = max(2, int(np.ceil(min_frac * F)))
+
+    def supported(p: np.ndarray) -> np.ndarray:
+        if len(p) == 0:
+            return np.zeros(0, bool)
+        k = voxel_keys(p, voxel)
+        j = np.clip(np.searchsorted(uniq, k), 0, len(uniq) - 1)
+        return (uniq[j] == k) & (counts[j] >= need)
+
+    return supported
+
+
+def voxel_keys(p: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 per voxel of the points (n, 3) (coordinates within ±10 km)."""
+    q = np.floor(np.asarray(p, float) / voxel).astype(np.int64) + (1 << 20)
+    return (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+
+
+def keep_points(f: FrameFeatures, keep_cloud: np.ndarray, keep_feat: np.ndarray) -> FrameFeatures:
+    """The frame's features and cloud restricted to the points kept."""
+    return dataclasses.replace(f, uv=f.uv[keep_feat], xyz=f.xyz[keep_feat], desc=f.desc[keep_feat],
+                               cloud=f.cloud[keep_cloud])
 
 
 def check_visible(feats: list[FrameFeatures], cfg: FeatureConfig, part: str, min_depth_px: int) -> None:

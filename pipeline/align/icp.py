@@ -53,7 +53,8 @@ class IcpResult:
     """``T`` the refined pose; ``fitness`` the share of demo points matched in the last
     iteration; ``rms_plane`` [m]; ``n_corr``; ``iterations``; ``sigma_rot`` [rad] and
     ``sigma_trans`` [m] the largest standard deviations from the Gauss-Newton covariance;
-    ``applied`` False when ICP was skipped (too few correspondences)."""
+    ``applied`` False when ICP was skipped (too few correspondences); ``cov`` (6, 6) the pose
+    covariance s² H⁻¹ (rotation first, left perturbation), None when not available."""
 
     T: np.ndarray
     fitness: float
@@ -63,6 +64,7 @@ class IcpResult:
     sigma_rot: float
     sigma_trans: float
     applied: bool
+    cov: np.ndarray | None = None
 
 
 def voxel_filter(points: np.ndarray, voxel: float, max_points: int, rng: np.random.Generator) -> np.ndarray:
@@ -70,7 +72,11 @@ def voxel_filter(points: np.ndarray, voxel: float, max_points: int, rng: np.rand
     if len(points) == 0:
         return points
     key = np.floor(points / voxel).astype(np.int64)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    # one integer per voxel, in the lexicographic order of (ix, iy, iz) (np.unique(axis=0)'s, 6x slower)
+    key -= key.min(0)
+    ext = key.max(0) + 1
+    _, inv, counts = np.unique((key[:, 0] * ext[1] + key[:, 1]) * ext[2] + key[:, 2], return_inverse=True,
+                               return_counts=True)
     inv = inv.reshape(-1)
     out = np.zeros((len(counts), 3))
     for c in range(3):
@@ -98,6 +104,27 @@ def estimate_normals(points: np.ndarray, k: int, tree: cKDTree | None = None) ->
     return nrm
 
 
+@dataclasses.dataclass(frozen=True)
+class Cloud:
+    """A voxel-filtered cloud (n, 3) with its normals (n, 3) and kd-tree (:func:`prepare_cloud`)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree | None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def prepare_cloud(points: np.ndarray, cfg: IcpConfig, rng: np.random.Generator) -> Cloud:
+    """Voxel filter (``cfg.voxel``, at most ``cfg.max_points``), normals and kd-tree of a cloud."""
+    P = voxel_filter(np.asarray(points, dtype=np.float64).reshape(-1, 3), cfg.voxel, cfg.max_points, rng)
+    if len(P) < 3:
+        return Cloud(P, np.zeros((len(P), 3)), None)
+    tree = cKDTree(P)
+    return Cloud(P, estimate_normals(P, cfg.normal_k, tree), tree)
+
+
 def _huber_w(r: np.ndarray, c: float) -> np.ndarray:
     a = np.abs(r)
     return np.where(a <= c, 1.0, c / np.maximum(a, 1e-12))
@@ -110,18 +137,17 @@ def _skew_batch(p: np.ndarray) -> np.ndarray:
                      np.stack([-p[:, 1], p[:, 0], z], -1)], -2)
 
 
-def icp_refine(T0: np.ndarray, demo_cloud: np.ndarray, live_cloud: np.ndarray,
+def icp_refine(T0: np.ndarray, demo_cloud: np.ndarray | Cloud, live_cloud: np.ndarray | Cloud,
                anchors_p: np.ndarray, anchors_q: np.ndarray, cfg: IcpConfig = IcpConfig(),
                rng: np.random.Generator | None = None) -> IcpResult:
-    """Refine T0 (demo -> live) by anchored point-to-plane ICP (module docstring)."""
+    """Refine T0 (demo -> live) by anchored point-to-plane ICP (module docstring). The clouds
+    are raw points or :class:`Cloud` s already prepared with the same ``cfg``."""
     rng = np.random.default_rng(0) if rng is None else rng
-    D = voxel_filter(demo_cloud, cfg.voxel, cfg.max_points, rng)
-    L = voxel_filter(live_cloud, cfg.voxel, cfg.max_points, rng)
-    if len(D) < cfg.min_correspondences or len(L) < cfg.min_correspondences:
+    dc = demo_cloud if isinstance(demo_cloud, Cloud) else prepare_cloud(demo_cloud, cfg, rng)
+    lc = live_cloud if isinstance(live_cloud, Cloud) else prepare_cloud(live_cloud, cfg, rng)
+    if len(dc) < cfg.min_correspondences or len(lc) < cfg.min_correspondences:
         return IcpResult(T0, 0.0, float("nan"), 0, 0, float("nan"), float("nan"), False)
-    tree = cKDTree(L)
-    nL = estimate_normals(L, cfg.normal_k, tree)
-    nD = estimate_normals(D, cfg.normal_k)
+    D, nD, L, nL, tree = dc.points, dc.normals, lc.points, lc.normals, lc.tree
     T = np.array(T0, dtype=np.float64)
     gate = cfg.max_dist
     sp2, sf2 = cfg.sigma_plane ** 2, cfg.sigma_feature ** 2
@@ -167,11 +193,12 @@ def icp_refine(T0: np.ndarray, demo_cloud: np.ndarray, live_cloud: np.ndarray,
         if np.linalg.norm(dx[:3]) < 1e-5 and np.linalg.norm(dx[3:]) < 1e-5:
             break
     sig_r = sig_t = float("nan")
+    C = None
     if H is not None:
         try:
             C = s2 * np.linalg.inv(H)
             sig_r = float(np.sqrt(max(np.linalg.eigvalsh(C[:3, :3]).max(), 0.0)))
             sig_t = float(np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0)))
         except np.linalg.LinAlgError:
-            pass
-    return IcpResult(T, n_corr / len(D), rms, n_corr, it, sig_r, sig_t, True)
+            C = None
+    return IcpResult(T, n_corr / len(D), rms, n_corr, it, sig_r, sig_t, True, C)

@@ -101,15 +101,20 @@ def refit(T: np.ndarray, P: np.ndarray, Q: np.ndarray, tau: float, rounds: int =
 
 
 def ransac_rigid(P: np.ndarray, Q: np.ndarray, cfg: RansacConfig = RansacConfig(),
-                 rng: np.random.Generator | None = None) -> RigidFit | None:
+                 rng: np.random.Generator | None = None, weights: np.ndarray | None = None) -> RigidFit | None:
     """Robust rigid fit of matched points P -> Q (n, 3); None when there are fewer than 3
-    matches or no triplet passes the tests."""
+    matches or no triplet passes the tests. ``weights`` (n,): draw the triplets' matches with
+    these relative probabilities (uniform without)."""
     n = len(P)
     if n < 3:
         return None
     rng = np.random.default_rng(cfg.seed) if rng is None else rng
     tau = cfg.inlier_threshold
-    idx = rng.integers(0, n, size=(cfg.iterations, 3))
+    if weights is None:
+        idx = rng.integers(0, n, size=(cfg.iterations, 3))
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        idx = rng.choice(n, size=(cfg.iterations, 3), p=w / w.sum())
     idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2])]
     if len(idx) == 0:
         return None

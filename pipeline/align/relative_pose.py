@@ -2,20 +2,33 @@
 
 Steps, for one object (frames and ΔT as in :mod:`.types`):
 
-1. **Features** (:mod:`.features`): SIFT keypoints inside each frame's mask, lifted to 3D in the
-   set's reference camera with the depth; the masked clouds.
+1. **Features** (:mod:`.features`): SIFT keypoints inside each frame's mask, detected with the
+   object at the same apparent size in both sets (:func:`~.features.matched_scales`: a live
+   view from further back than the demo's is not compared at a finer resolution than it has),
+   lifted to 3D in the set's reference camera with the depth of a plane fitted around each
+   keypoint; the masked clouds.
 2. **Pairs**: for each of the M x N (demo i, live j) pairs, descriptor matches by Lowe's ratio
    test (nearest / second nearest < ``ratio``), then RANSAC (:mod:`.ransac`) on the 3D-3D
    matches: one hypothesis T_ij per pair with at least ``min_inliers`` inliers.
 3. **Combine**: the matches of all pairs are pooled (the object is static within each set, so
-   every pair sees the same ΔT); each pair's hypothesis is scored by its MSAC cost on the
-   pool, the best one wins, and Kabsch on all its pooled inliers gives the feature pose
-   T_feat. Pairs whose own hypothesis lies within 5° / 2 cm of it "agree"; the best
-   hypothesis that disagrees (more than 10° or 3 cm away) measures ambiguity.
+   every pair sees the same ΔT) and merged into distinct correspondences (one per pair of
+   demo / live voxels: the M x N views repeat the same match); two more hypotheses come from
+   RANSAC on the pool and on the distinct correspondences; each hypothesis is scored by its
+   MSAC cost on the distinct correspondences (a chance match that the views repeat a dozen
+   times is still one piece of evidence), the best one wins, and Kabsch on all its pooled
+   inliers gives the feature pose T_feat. Pairs whose own hypothesis lies within 5° / 2 cm of
+   it "agree", within 3 of its own standard errors "are consistent"; the best hypothesis that
+   disagrees (more than 10° or 3 cm away) measures ambiguity. The clouds keep only what the
+   frames of their set agree on (:func:`~.features.static_support`: not a passing hand).
 4. **ICP** (:mod:`.icp`): anchored point-to-plane ICP of the merged demo cloud onto the merged
    live cloud, started at T_feat.
-5. **Score** (:mod:`.score`): a logistic model of inlier counts, residuals, agreement,
-   ambiguity and the ICP fit, calibrated on the alignment benchmark, and the flag.
+5. **Evidence** (:mod:`.evidence`): the share of the demo cloud the pose puts in the live
+   cameras' free space; the share of frame pairs whose matches support the pose; whether the
+   object is rotationally symmetric (slippage of both clouds), with its axis, so that a spin
+   about it that no texture fixes is recognised as such.
+6. **Score** (:mod:`.score`): a sign-constrained logistic model of the predicted rotation error,
+   the distinct inliers, the free-space violations and the ICP fit,
+   calibrated on the alignment benchmark's calibration seeds (near and far views), and the flag.
 
 Bad input raises :class:`~.types.AlignmentError` (``BAD_INPUT``, ``NOT_VISIBLE``,
 ``TOO_FEW_DEPTH``, ``TOO_FEW_MATCHES``, ``NO_CONSENSUS``); nothing is returned for a pose that
@@ -38,8 +51,18 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import check_rigid, pose_error
-from .features import FeatureConfig, FrameFeatures, check_visible, extract
-from .icp import IcpConfig, icp_refine
+from .evidence import rotational_slippage, symmetry_axis, visibility_violations
+from .features import (
+    FeatureConfig,
+    FrameFeatures,
+    check_visible,
+    extract,
+    keep_points,
+    matched_scales,
+    static_support,
+    voxel_keys,
+)
+from .icp import IcpConfig, icp_refine, prepare_cloud
 from .ransac import RansacConfig, msac_cost, ransac_rigid, refit, residuals
 from .score import ScoreConfig, score_pose
 from .types import AlignmentError, FailureReason, RelativePose, RGBDFrame
@@ -70,6 +93,10 @@ class AlignConfig:
     max_pairs: int = 0  # 0: all M x N pairs; else the pairs with most matches
     pooled_iterations: int = 1000  # RANSAC triplets drawn from all pairs' matches together
     max_pooled_matches: int = 2000  # pooled matches used to draw and score hypotheses (random subset)
+    symmetry_ratio: float = 0.06  # slippage ratio below which a cloud counts as rotationally symmetric
+    static_frac: float = 0.3  # points must lie in voxels this share of a set's frames fill (0: off)
+    static_voxel: float = 0.01  # [m] the voxels of that test
+    vote_voxel: float = 0.004  # [m] matches within the same demo and live voxels are one correspondence
 
     def __post_init__(self):
         if self.demo_frames < 1 or self.live_frames < 1:
@@ -174,8 +201,14 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     fc = config.features
     timing: dict[str, float] = {}
     t0 = time.perf_counter()
-    demo_f = [extract(f.rgb, f.depth_m, m, K, f.T_ref_c, fc) for f, m in zip(demo_frames, demo_masks)]
-    live_f = [extract(f.rgb, f.depth_m, m, K_l, f.T_ref_c, fc) for f, m in zip(live_frames, live_masks)]
+    s_d, s_l = matched_scales([int(np.count_nonzero(m)) for m in demo_masks],
+                              [int(np.count_nonzero(m)) for m in live_masks], fc)
+    demo_f = [extract(f.rgb, f.depth_m, m, K, f.T_ref_c, fc, scale=s)
+              for f, m, s in zip(demo_frames, demo_masks, s_d)]
+    live_f = [extract(f.rgb, f.depth_m, m, K_l, f.T_ref_c, fc, scale=s)
+              for f, m, s in zip(live_frames, live_masks, s_l)]
+    if config.static_frac > 0:  # clouds without what moves within a set (a hand in a bled mask)
+        demo_f, live_f = (_static_only(fs, config) for fs in (demo_f, live_f))
     timing["features"] = time.perf_counter() - t0
     check_visible(live_f, fc, "live", config.min_depth_px)
     check_visible(demo_f, fc, "demo", config.min_depth_px)
@@ -196,14 +229,18 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     t0 = time.perf_counter()
     rc = config.ransac
     rng = np.random.default_rng(rc.seed)
-    hyps, hyp_pair, pair_inl = [], [], np.zeros(len(pairs), int)
+    hyps, hyp_pair, pair_inl, pair_sig = [], [], np.zeros(len(pairs), int), []
     for k in range(len(pairs)):
         sel = pair_id == k
-        fit = ransac_rigid(P[sel], Q[sel], rc, rng)
-        if fit is not None and fit.n_inliers >= rc.min_inliers:
-            hyps.append(fit.T)
+        pf = ransac_rigid(P[sel], Q[sel], rc, rng)
+        if pf is not None and pf.n_inliers >= rc.min_inliers:
+            hyps.append(pf.T)
             hyp_pair.append(k)
-            pair_inl[k] = fit.n_inliers
+            pair_inl[k] = pf.n_inliers
+            # the pair's own predicted rotation / centroid error (as the score's σ̂_θ, σ̂_t)
+            n_k = pf.n_inliers
+            pair_sig.append((pf.rms / (max(_spread(P[sel][pf.inliers]), 1e-3) * np.sqrt(n_k)),
+                             pf.rms / np.sqrt(n_k)))
     n_pair_hyps = len(hyps)
     # pooled hypotheses: triplets drawn from all pairs' matches at once (few matches per pair)
     sub = (rng.choice(len(P), config.max_pooled_matches, replace=False)
@@ -212,6 +249,13 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     if pooled is not None and pooled.n_inliers >= rc.min_inliers:
         hyps.append(pooled.T)
         hyp_pair.append(-1)
+    # and from the distinct correspondences: a demo / live point pair that several frame pairs
+    # matched counts once, drawn in proportion to how many pairs found it
+    Pu, Qu, votes = _distinct_matches(P, Q, config.vote_voxel)
+    voted = ransac_rigid(Pu, Qu, dataclasses.replace(rc, iterations=config.pooled_iterations), rng, weights=votes)
+    if voted is not None and voted.n_inliers >= 3:
+        hyps.append(voted.T)
+        hyp_pair.append(-2)
     if not hyps:
         raise AlignmentError(FailureReason.NO_CONSENSUS,
                              f"no frame pair has a rigid motion with {rc.min_inliers}+ inlier matches "
@@ -219,7 +263,8 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
                              details={"matches": n_matches, "pairs": len(pairs)})
     Hs = np.stack(hyps)
     tau = rc.inlier_threshold
-    cost = msac_cost(residuals(Hs, P[sub], Q[sub]), tau)
+    # the winner explains the most distinct correspondences (not the most repeated ones)
+    cost = msac_cost(residuals(Hs, Pu, Qu), tau)
     best = int(np.argmin(cost))
     fit = refit(Hs[best], P, Q, tau, rounds=3)
     T_feat = fit.T
@@ -233,6 +278,10 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     # agreement of the pairs' own poses, and rivals: hypotheses explaining other matches
     dt, dr = _pose_error_at(Hs[:n_pair_hyps], T_feat, P[fit.inliers])
     agree = (dt <= config.agree_trans) & (dr <= config.agree_rot)
+    # a pair is consistent when its pose lies within 3 of its own standard errors of the winner
+    sig = np.array(pair_sig).reshape(-1, 2)
+    consistent = (dr <= np.maximum(config.agree_rot, 3.0 * sig[:, 0])) & (dt <= np.maximum(config.agree_trans,
+                                                                                              3.0 * sig[:, 1]))
     inl_h = residuals(Hs, P[sub], Q[sub]) < tau
     overlap = (inl_h & fit.inliers[sub][None]).sum(1) / np.maximum(inl_h.sum(1), 1)
     rival = overlap < 0.5
@@ -243,16 +292,35 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     t0 = time.perf_counter()
     T = T_feat
     icp = None
+    crng = np.random.default_rng(rc.seed)
+    D = prepare_cloud(np.concatenate([f.cloud for f in demo_f]), config.icp, crng)
+    L = prepare_cloud(np.concatenate([f.cloud for f in live_f]), config.icp, crng)
     if config.icp.enabled:
-        D = np.concatenate([f.cloud for f in demo_f])
-        L = np.concatenate([f.cloud for f in live_f])
-        icp = icp_refine(T_feat, D, L, P[fit.inliers], Q[fit.inliers], config.icp, np.random.default_rng(rc.seed))
+        icp = icp_refine(T_feat, D, L, P[fit.inliers], Q[fit.inliers], config.icp)
         if icp.applied:
             T = icp.T
     timing["icp"] = time.perf_counter() - t0
-    # stats and score
+    # evidence beyond the fit: free space, support across pairs, symmetry
+    t0 = time.perf_counter()
     r_final = residuals(T, P, Q)
     inl_final = r_final < tau
+    vis = visibility_violations(T, D, [f.depth_m for f in live_frames], [f.T_ref_c for f in live_frames], K_l,
+                                live_masks)
+    n_pm = np.bincount(pair_id, minlength=len(pairs))
+    n_pi = np.bincount(pair_id[inl_final], minlength=len(pairs))
+    judged = n_pm >= 8
+    support = float(np.mean(n_pi[judged] >= 3)) if judged.any() else float("nan")
+    sym = symmetry_axis(rotational_slippage(D), rotational_slippage(L), T, config.symmetry_ratio)
+    sig_spin = sig_perp = float("nan")
+    if icp is not None and icp.applied and icp.cov is not None:
+        Crr = icp.cov[:3, :3]
+        if sym["symmetric"]:
+            a = np.asarray(sym["sym_axis"])
+            Pp = np.eye(3) - np.outer(a, a)
+            sig_spin = float(np.sqrt(max(a @ Crr @ a, 0.0)))
+            sig_perp = float(np.sqrt(max(np.linalg.eigvalsh(Pp @ Crr @ Pp).max(), 0.0)))
+    timing["evidence"] = time.perf_counter() - t0
+    # stats and score
     spread = _spread(P[fit.inliers])
     icp_dt, icp_dr = pose_error(T, T_feat)
     stats = {
@@ -260,6 +328,11 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
         "demo_mask_px": [f.mask_px for f in demo_f], "live_mask_px": [f.mask_px for f in live_f],
         "pairs": len(pairs), "pairs_with_pose": n_pair_hyps, "pairs_agree": int(agree.sum()),
         "agree_frac": float(agree.sum() / max(n_pair_hyps, 1)),
+        "consistent_frac": float(consistent.sum() / max(n_pair_hyps, 1)),
+        "pair_support": support, "pairs_judged": int(judged.sum()),
+        "free_space": float(vis.free), "free_space_checked": int(vis.checked), "hidden": float(vis.hidden),
+        "hidden_checked": int(vis.facing),
+        **sym, "icp_sigma_spin": sig_spin, "icp_sigma_perp": sig_perp,
         "matches": n_matches, "inliers": int(fit.n_inliers), "inliers_final": int(inl_final.sum()),
         "inlier_frac": float(fit.n_inliers / max(n_matches, 1)),
         "unique_demo_inliers": int(n_unique),
@@ -277,6 +350,21 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     flagged = bool(score < config.score.flag_below)
     stats["T_feat"] = T_feat.tolist()
     return RelativePose(T, score, flagged, stats, time.perf_counter() - t_start, "features")
+
+
+def _distinct_matches(P: np.ndarray, Q: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pooled matches with one per (demo voxel, live voxel) pair, and how many each stands for."""
+    key = np.stack([voxel_keys(P, voxel), voxel_keys(Q, voxel)], 1)
+    _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    return P[first], Q[first], counts.astype(np.float64)
+
+
+def _static_only(feats: list[FrameFeatures], config: AlignConfig) -> list[FrameFeatures]:
+    """The frames' clouds without what moves within the set (:func:`~.features.static_support`).
+    The keypoints stay: a keypoint on a passing hand finds no match that RANSAC would keep,
+    while testing keypoints near the mask's border against a voxel grid would lose good ones."""
+    ok = static_support([f.cloud for f in feats], config.static_voxel, config.static_frac)
+    return [keep_points(f, ok(f.cloud), np.ones(f.n, bool)) for f in feats]
 
 
 def _pair_matches(demo_f: list[FrameFeatures], live_f: list[FrameFeatures], ratio: float,

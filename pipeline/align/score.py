@@ -1,23 +1,44 @@
 """The pose score: a calibrated probability that ΔT is within 5° / 2 cm of the truth.
 
-From the estimator's statistics (:func:`score_features`)::
+Four features of the estimator's statistics (:func:`score_features`), each with a physical
+meaning and a known direction, so that the fit can only weigh them, never turn them round::
 
-    x = [ log(1 + n_u),            n_u: distinct demo points among the pooled inliers
-          a,                       a: share of frame pairs whose own pose agrees (5° / 2 cm)
-          ρ,                       ρ: inliers of the best disagreeing hypothesis / the winner's
-          r_f / 1 cm,              r_f: RMS residual of the feature inliers
-          f_icp,                   f_icp: share of demo cloud points ICP matched (0 without ICP)
-          log σ̂_θ ]                σ̂_θ = r_f / (s √n_u): rotation error a Kabsch fit of n_u
-                                   points spread s [m] (RMS distance to their centroid) with
-                                   residual r_f predicts [rad]
+    x = [ ln(σ̂_θ / 1°),    σ̂_θ = r_f / (s √n_u): the rotation error a Kabsch fit of n_u points of
+                            spread s [m] (RMS distance to their centroid) with residual r_f [m]
+                            predicts [rad]: noisier or more compact evidence, a larger error   (−)
+          ln n_u,           n_u: distinct demo points among the pooled inliers: how much of the
+                            surface supports the pose (a coincidental consensus has few)       (+)
+          √φ,               φ: share of the demo cloud that the pose puts in the live cameras'
+                            free space (:func:`.evidence.visibility_violations`): a wrong pose
+                            puts the object where the live camera sees through                 (−)
+          f_icp ]           f_icp: share of demo cloud points ICP matched (0 without ICP)       (+)
 
-    score = 1 / (1 + exp(−(w · x + b)))
+    score = 1 / (1 + exp(−(w · x + b))),     sign(w_k) fixed as marked
 
-``w`` and ``b`` were fitted by logistic regression (Newton's method, a little L2) to the
-"good" label (rotation ≤ 5° and translation ≤ 2 cm) on calibration cases of ``hrt1 bench align
---calibrate`` (seeds disjoint from the benchmark's), and ``flag_below`` was chosen on the same
-cases so that at least 90% of the bad poses and at most 10% of the good ones are flagged.
-Rerun ``hrt1 bench align --calibrate`` to refit after changing the estimator.
+The residual r_f enters only through σ̂_θ, i.e. relative to the lever arm and the number of
+points: depth noise grows as z², so a far view has larger residuals without being wrong (the
+previous model also weighed r_f on its own, and ln n_u against ln σ̂_θ, and flagged a quarter
+of the accurate poses seen from 1.2 m). With w_1 < 0 and w_2 > 0, more distinct inliers always
+raise the score (by w_2 − w_1 / 2 per unit of ln n_u).
+
+Also tried, and left out because they added nothing on the calibration cases once these four
+were in (their fitted weight was 0 or the cross-validated log-loss rose): the share of frame
+pairs whose own pose agrees with the final one (``agree_frac``, ``consistent_frac``) or whose
+matches support it (``pair_support``), the ICP covariance's rotation σ, the share of the demo
+surface buried behind the live one (``hidden``: other objects hide parts of an object as
+well). They stay in the statistics.
+
+Labels: "good" is rotation ≤ 5° and translation ≤ 2 cm at the object; for an object the
+estimator finds rotationally symmetric (``stats["symmetric"]``: a bottle, a plate) the spin
+about its axis, which no view can fix where the texture does not, is not counted.
+
+``w`` and ``b`` were fitted by sign-constrained logistic regression (:func:`fit_logistic`: L2,
+standardised features) on ``hrt1 bench align --calibrate`` (seeds 1000+, disjoint from the
+benchmark's; the eight synthetic tasks; the wide placement seen from the live robot, the same
+from 0.25-0.6 m further back and turned up to 20°, and the default placement from there, i.e.
+the end-to-end benchmark's first look), and ``flag_below`` chosen there (:func:`choose_threshold`)
+so that at least 90% of the bad poses and at most 10% of the good ones are flagged. Rerun
+``hrt1 bench align --calibrate`` to refit after changing the estimator.
 """
 from __future__ import annotations
 
@@ -27,15 +48,21 @@ from typing import Any
 
 import numpy as np
 
-FEATURE_NAMES = ("log_unique_inliers", "agree_frac", "rival_ratio", "feat_rms_cm", "icp_fitness",
-                 "log_pred_rot")
+FEATURE_NAMES = ("log_pred_rot_deg", "log_unique_inliers", "sqrt_free_space", "icp_fitness")
+SIGNS = (-1, +1, -1, +1)  # the direction each feature may move the score (fit_logistic's bounds)
 
-# fitted by `hrt1 bench align --calibrate --seeds 12` (84 cases of seeds 1000-1011: 76 with a
-# pose, 66 of them good; see the module docstring). The rival ratio was 0 in every case (the
-# pairs' own hypotheses never split into two camps there), so its weight came out 0.
-_WEIGHTS = (-1.4054, 2.5382, 0.0, -9.2974, 4.2335, -3.186)
-_BIAS = -8.6276
-_FLAG_BELOW = 0.6518  # flagged on the calibration cases: 90% of the bad, 4.5% of the good
+# fitted by `hrt1 bench align --calibrate --seeds 24` (seeds 1000-1023, the eight synthetic tasks,
+# views wide / far / e2e: 1080 cases, 994 with a pose, 940 of them good, 54 bad, 86 failed); there
+# the threshold flags 49 of the 54 bad poses (90.7%; with the failures 96.4% of all bad cases)
+# and 1 of the 940 good ones (0.1%); 4-fold cross-validation by seed: 90.7% / 0.4%. Held out:
+# the benchmark's seeds 0-5 in the three views (126 cases) 95.7% / 0%; the end-to-end
+# benchmark's first looks (demo seed 0, placements 100-105, eight tasks, classical masks:
+# 90 objects) 3 of 3 bad and 1 of 87 good flagged.
+_WEIGHTS = (-1.2257, 1.0227, -17.8587, 3.1456)
+_BIAS = -0.4162
+_FLAG_BELOW = 0.6776
+CALIBRATION = {"seeds": (1000, 1023), "views": ("wide", "far", "e2e"), "cases": 1080, "with_pose": 994,
+               "bad_poses": 54, "failed": 86, "bad_flagged": 0.907, "good_flagged": 0.001}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,15 +77,29 @@ class ScoreConfig:
                              f"got {len(self.weights)}")
 
 
+def _finite(v, default: float) -> float:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return default
+    return v if np.isfinite(v) else default
+
+
+def predicted_rotation_error(stats: Mapping[str, Any]) -> float:
+    """σ̂_θ [rad] of the module docstring."""
+    n_u = max(_finite(stats.get("unique_demo_inliers"), 1.0), 1.0)
+    r_f = _finite(stats.get("feat_rms"), 0.02)
+    spread = max(_finite(stats.get("spread"), 1e-3), 1e-3)
+    return max(r_f, 1e-4) / (spread * np.sqrt(n_u))
+
+
 def score_features(stats: Mapping[str, Any]) -> np.ndarray:
-    """The feature vector x of the module docstring."""
-    n_u = max(float(stats["unique_demo_inliers"]), 1.0)
-    r_f = float(stats["feat_rms"]) if np.isfinite(stats["feat_rms"]) else 0.02
-    spread = max(float(stats["spread"]), 1e-3)
-    pred_rot = max(r_f, 1e-4) / (spread * np.sqrt(n_u))
-    fit = float(stats.get("icp_fitness", 0.0)) if stats.get("icp_applied", False) else 0.0
-    return np.array([np.log1p(n_u), float(stats["agree_frac"]), float(stats["rival_ratio"]), r_f / 0.01,
-                     fit, np.log(pred_rot)])
+    """The feature vector x of the module docstring. A statistic an older or remote estimator
+    does not give counts as no evidence (free space: none seen; ICP: not applied)."""
+    n_u = max(_finite(stats.get("unique_demo_inliers"), 1.0), 1.0)
+    free = min(max(_finite(stats.get("free_space"), 0.0), 0.0), 1.0)
+    fit = _finite(stats.get("icp_fitness"), 0.0) if stats.get("icp_applied", False) else 0.0
+    return np.array([np.log(np.degrees(predicted_rotation_error(stats))), np.log(n_u), np.sqrt(free), fit])
 
 
 def score_pose(stats: Mapping[str, Any], cfg: ScoreConfig = ScoreConfig()) -> float:
@@ -66,26 +107,36 @@ def score_pose(stats: Mapping[str, Any], cfg: ScoreConfig = ScoreConfig()) -> fl
     return float(1.0 / (1.0 + np.exp(-np.clip(z, -50.0, 50.0))))
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) -> tuple[np.ndarray, float]:
-    """Weights and bias of an L2-regularised logistic regression (Newton / IRLS), features
-    standardised inside and mapped back."""
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1.0, iters: int = 500,
+                 signs: tuple[int, ...] | None = None) -> tuple[np.ndarray, float]:
+    """Weights and bias of an L2-regularised logistic regression, optionally sign-constrained.
+
+    Minimises Σ_k ln(1 + exp(−t_k (w · z_k + b))) + ½ l2 ‖w‖² over standardised features
+    z = (x − μ) / σ (t = ±1 the label) by L-BFGS-B, with w_j ≥ 0 where ``signs[j]`` > 0 and
+    w_j ≤ 0 where it is < 0 (σ > 0 keeps the signs when mapped back to x)."""
+    from scipy.optimize import minimize
+
     X = np.asarray(X, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     mu, sd = X.mean(0), X.std(0) + 1e-9
-    Z = np.concatenate([(X - mu) / sd, np.ones((len(X), 1))], 1)
-    w = np.zeros(Z.shape[1])
-    reg = l2 * np.eye(Z.shape[1])
-    reg[-1, -1] = 0.0
-    for _ in range(iters):
-        p = 1.0 / (1.0 + np.exp(-np.clip(Z @ w, -50, 50)))
-        g = Z.T @ (p - y) + reg @ w
-        H = (Z * (p * (1 - p))[:, None]).T @ Z + reg + 1e-9 * np.eye(len(w))
-        step = np.linalg.solve(H, g)
-        w -= step
-        if np.abs(step).max() < 1e-8:
-            break
-    weights = w[:-1] / sd
-    bias = float(w[-1] - np.dot(weights, mu))
+    Z = (X - mu) / sd
+    t = 2.0 * y - 1.0
+
+    def loss(w):
+        m = -t * (Z @ w[:-1] + w[-1])
+        p = 0.5 * (1.0 + np.tanh(0.5 * m))  # 1 / (1 + exp(-m)), without overflow
+        g = -t * p
+        return (float(np.sum(np.logaddexp(0.0, m)) + 0.5 * l2 * np.dot(w[:-1], w[:-1])),
+                np.concatenate([Z.T @ g + l2 * w[:-1], [g.sum()]]))
+
+    signs = (0,) * X.shape[1] if signs is None else tuple(signs)
+    if len(signs) != X.shape[1]:
+        raise ValueError(f"fit_logistic: {len(signs)} signs for {X.shape[1]} features")
+    bounds = [(0.0, None) if s > 0 else (None, 0.0) if s < 0 else (None, None) for s in signs] + [(None, None)]
+    res = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B", bounds=bounds,
+                   options={"maxiter": iters})
+    weights = res.x[:-1] / sd
+    bias = float(res.x[-1] - np.dot(weights, mu))
     return weights, bias
 
 

@@ -2,7 +2,8 @@
 
 Prints ``{"object", "T_delta" (4x4, camera frame, the paper's ΔT: T_co^live = ΔT · T_co^demo),
 "score" (calibrated probability of being within 5° / 2 cm), "flagged" (operator must check),
-"time_s"}`` (+ the frames used and the estimator). Masks come from ``out/masks/NAME/`` of each
+"time_s"}`` (+ "symmetric": the object is rotationally symmetric, so its spin about the axis
+is not counted as an error, the frames used and the estimator). Masks come from ``out/masks/NAME/`` of each
 folder; NAME may also be a role of the demo's meta.json (``manipulated`` / ``secondary``).
 
 Frames: ``--demo-frames`` / ``--live-frames`` ("0,3,5", "0-9", "0-40:4"); by default M = 10
@@ -107,7 +108,8 @@ class Aligner:
         except AlignmentError as exc:
             raise exc if exc.obj else exc.for_object(obj) from None
         return {"object": obj, "T_delta": np.asarray(res.T_delta).tolist(), "score": round(float(res.score), 4),
-                "flagged": bool(res.flagged), "time_s": round(float(res.time_s), 4),
+                "flagged": bool(res.flagged), "symmetric": bool(res.stats.get("symmetric", False)),
+                "time_s": round(float(res.time_s), 4),
                 "load_s": round(load_s, 4), "estimator": res.estimator,
                 "demo_frames": list(d.indices), "live_frames": list(lv.indices),
                 "T_bc_live": lv.T_bc_ref.tolist(), "_result": res}
@@ -145,7 +147,8 @@ def run(args) -> int:
     T = np.asarray(row["T_delta"])
     from pipeline.geometry import rotation_angle
 
-    print(f"{row['object']}: score {row['score']:.3f}{'  FLAGGED: check this pose' if row['flagged'] else ''}")
+    print(f"{row['object']}: score {row['score']:.3f}{'  FLAGGED: check this pose' if row['flagged'] else ''}"
+          f"{'  (rotationally symmetric: its spin about the axis is free)' if row['symmetric'] else ''}")
     print(f"  ΔT (camera frame): turn {np.degrees(rotation_angle(T[:3, :3])):.2f}°, shift "
           f"{np.linalg.norm(T[:3, 3]):.3f} m; {row['time_s']:.2f} s ({row['estimator']}), frames demo "
           f"{row['demo_frames']} live {row['live_frames']}")
