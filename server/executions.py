@@ -719,12 +719,15 @@ class Executions:
         q_now = np.array([obs.joints[n] for n in names])
         vlim = np.array([robot.model.velocity_limit[n] for n in names]) if hasattr(robot.model, "velocity_limit") \
             else np.array(robot.model.arm_velocity_limit)
+        lo = np.array([robot.model.lower[n] for n in names])
+        hi = np.array([robot.model.upper[n] for n in names])
         timing = TimingConfig()  # the planner's (its default PlanConfig)
         steps: list[dict] = [{"kind": "gripper", "closed": bool(closed[0]), "waypoint": 0, "dwell": 0.0}]
         for k, piece in enumerate(gripper_pieces(Q, closed, s, q_start=q_now)):
             if piece.moves:
                 try:
-                    timed = time_parameterize(piece.q, vlim, timing, s_waypoints=piece.s)
+                    timed = time_parameterize(piece.q, vlim, timing, s_waypoints=piece.s,
+                                              position_limits=(lo, hi))
                 except NoSolutionFound as exc:
                     raise ExecutionError(f"timing piece {k + 1} of the plan (waypoints {int(piece.rows[0])}.."
                                          f"{int(piece.rows[-1])}) failed: {exc}; nothing was sent", 409) from None

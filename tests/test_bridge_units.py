@@ -183,6 +183,28 @@ def test_grasp_carry_and_release(model):
     assert box.T_wo[2, 3] == pytest.approx(z_floor) and z_floor <= z_before
 
 
+def test_held_object_slips_up_instead_of_passing_through_its_support(model):
+    import dataclasses
+
+    sim = _sim(model)
+    box = sim.world.objects["box"]
+    T_we = sim.T_wb() @ sim.T_be()
+    box.T_wo = T_we @ invert(box.obj.T_o_pinch)
+    t = _run(sim, 0.0, 0.1)
+    sim.on_gripper(0.0, t)
+    t = _run(sim, t, t + 1.2)
+    assert sim.attached == "box"
+    z_held = float(box.T_wo[2, 3])
+    # a surface appears 3 cm above the held box's bottom, right under it: the box is pressed onto
+    # it and slips up in the fingers (not pushed through), and keeps that offset afterwards
+    sim.world.table = dataclasses.replace(sim.world.table, centre_xy=tuple(box.T_wo[:2, 3]), height=z_held + 0.03)
+    t = _run(sim, t, t + 0.05)
+    assert box.T_wo[2, 3] == pytest.approx(z_held + 0.03)
+    sim.world.table = dataclasses.replace(sim.world.table, height=z_held - 0.2)
+    t = _run(sim, t, t + 0.05)
+    assert box.T_wo[2, 3] == pytest.approx(z_held + 0.03) and sim.attached == "box"
+
+
 def test_gripper_far_from_objects_closes_fully(model):
     sim = _sim(model)
     t = _run(sim, 0.0, 0.1)

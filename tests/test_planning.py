@@ -156,6 +156,25 @@ def test_toppra_output_within_limits():
     assert abs(tr.qd[0]).max() < 1e-6 and abs(tr.qd[-1]).max() < 1e-6
 
 
+
+def test_toppra_clips_spline_overshoot_at_position_limits():
+    # waypoints that rest on joint 0's upper limit: the cubic spline passes it between them
+    t = np.linspace(0.0, 1.0, 40)
+    Q = np.zeros((40, 2))
+    Q[:, 0] = np.minimum(2.16, 1.6 + 1.2 * np.sin(np.pi * t))
+    Q[:, 1] = 0.3 * t
+    lo, hi = np.array([-2.16, -1.0]), np.array([2.16, 1.0])
+    raw = time_parameterize(Q, np.ones(2))
+    assert raw.q[:, 0].max() > 2.16 + 1e-5  # the overshoot this guards against
+    tr = time_parameterize(Q, np.ones(2), position_limits=(lo, hi))
+    assert tr.q[:, 0].max() <= 2.16 and tr.q[:, 0].min() >= -2.16
+    np.testing.assert_allclose(tr.q[-1], Q[-1], atol=1e-9)
+    with pytest.raises(NoSolutionFound, match="joint 0's limit by"):
+        time_parameterize(Q, np.ones(2), position_limits=(lo, hi - np.array([0.05, 0.0])))
+    with pytest.raises(InputError, match="position_limits"):
+        time_parameterize(Q, np.ones(2), position_limits=(lo[:1], hi))
+
+
 @pytest.mark.parametrize("bad, match", [
     (np.zeros((0, 4, 4)), "empty"),
     (np.eye(4)[None], "one-pose"),

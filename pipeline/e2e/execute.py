@@ -121,10 +121,10 @@ class ExecResult:
     seconds: float
 
 
-def _piece(q: np.ndarray, vlim: np.ndarray, timing, s=None):
+def _piece(q: np.ndarray, vlim: np.ndarray, timing, s, limits):
     from ..planning import time_parameterize
 
-    return time_parameterize(q, vlim, timing, s_waypoints=s)
+    return time_parameterize(q, vlim, timing, s_waypoints=s, position_limits=limits)
 
 
 def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, vlim: np.ndarray, *,
@@ -156,7 +156,7 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
     for seq, piece in enumerate(pieces, 1):
         t0 = clock.t
         if piece.moves:
-            timed = _piece(piece.q, vlim, timing, piece.s)
+            timed = _piece(piece.q, vlim, timing, piece.s, (sim.model.arm_lower, sim.model.arm_upper))
             plan = TrajectoryPlan.from_timed(f"{plan_prefix}-{seq}", timed, arm)
             sim.on_trajectory(plan, clock.t)
             refused = [e for e in sim.drain_events() if e.state in ("refused", "duplicate")]

@@ -8,7 +8,10 @@
 3. Stage I (base pose) -> the base driven there on odometry (with its noise);
 4. **a second look from the new pose** (closed loop): new live frames, new ΔT, the reference
    and the cloud rebuilt in the new base frame: the drift of the drive does not reach the arm;
-5. Stage II + TOPP-RA -> the plan's checks (limits, clearance) -> execution -> score.
+5. Stage II + TOPP-RA -> the plan's checks (limits, clearance) -> execution -> score. When the
+   corrected reference is out of reach from where the base stopped (the drive's drift moved it
+   past the arm's reach), Stage I places the base again for it, the base drives, the robot looks
+   once more, and Stage II plans from that look (at most ``base_retries`` times).
 
 ``hrt1_open``: the same without step 4 (the paper): Stage II tracks the first look's reference
 moved into the new base frame by the odometry's displacement.
@@ -143,17 +146,47 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
             points2 = lk2.points_b
             T_w_frame = sim.T_wb()  # the frame the reference was perceived in, truly
+            row["base_retries"] = 0
         else:
             T_nb = dr.T_new_old
             T_be2 = T_nb[None] @ T_be
             points2 = lk.points_b @ T_nb[:3, :3].T + T_nb[:3, 3] if len(lk.points_b) else lk.points_b
             T_w_frame = placement.T_wb @ invert(T_nb)  # the first look's base, as the robot believes it moved
         stage = "plan_joints"
-        req2, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
-        try:
-            p2 = plan(req2, method="ik" if method == "ditto" else "hrt1", fixed_base=True)
-        except NoSolutionFound as exc:
-            raise TrialStop("failed", stage, str(exc)) from None
+        while True:
+            req2, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
+            try:
+                p2 = plan(req2, method="ik" if method == "ditto" else "hrt1", fixed_base=True)
+                break
+            except NoSolutionFound as exc:
+                if method != "hrt1" or exc.status != "unreachable" or row["base_retries"] >= cfg.base_retries:
+                    raise TrialStop("failed", stage, str(exc)) from None
+            # closed loop: the corrected reference is out of reach from where the base stopped
+            # (the drive's drift): place the base again for it, drive, look again
+            row["base_retries"] += 1
+            stage = "plan_base_again"
+            req, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
+            try:
+                p1 = plan(req, method="hrt1", fixed_base=False)
+            except NoSolutionFound as exc:
+                raise TrialStop("failed", stage, str(exc)) from None
+            stage = "drive_again"
+            T_wb_then = sim.T_wb()
+            dr = drive_base(clock, tuple(p1.base), cfg.drive_timeout)
+            if not dr.reached:
+                raise TrialStop("failed", stage, f"the base did not reach its goal in {cfg.drive_timeout:.0f} s")
+            row.setdefault("drive_again", []).append({"seconds": dr.seconds, "odom_error_m": dr.odom_error_m,
+                                                      "moved_m": float(np.linalg.norm(
+                                                          (invert(T_wb_then) @ sim.T_wb())[:2, 3]))})
+            stage = "look_again"
+            lk2 = _look(prep, demo, sim, workdir / f"look{1 + row['base_retries']}", cfg,
+                        placement.seed * 10 + 2 + row["base_retries"], stage)
+            sec["align2"] += lk2.seconds["align"]
+            sec["stage1"] += float(p1.seconds.get("stage1", 0.0))
+            T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
+            points2 = lk2.points_b
+            T_w_frame = sim.T_wb()
+            stage = "plan_joints"
         sec["stage2"] = float(p2.seconds.get("stage2", 0.0))
         sec["toppra"] = float(p2.seconds.get("toppra", 0.0))
         row["plan"] = {"waypoints": len(p2.q_waypoints), "kept": len(p2.kept_indices),
@@ -173,7 +206,8 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         row["_log"] = log
         row["_reference_w"] = np.einsum("ij,njk->nik", T_w_frame, p2.stage2.T_target)
         row["_waypoint_times"] = ex.waypoint_times
-        if not ex.ok:
+        if not ex.ok:  # the plan did not run to its end: not a completed task, whatever the poses say
+            row["task_completion"] = False
             raise TrialStop("failed", stage, ex.reason)
         if not row["task_completion"]:
             row["status"], row["stage"] = "failed", "score"

@@ -7,7 +7,8 @@
 - **Outliers**: a frame whose translation is farther than ``max_jump_m`` from every one of its
   valid neighbours (``window`` each side) is made invalid and flagged ``outlier_jump``.
 - **Jitter**: keypoints are smoothed by a local quadratic fit over time, Gaussian-weighted
-  (``sigma_frames``; it keeps the motion, where an average lags), *within*
+  (``sigma_frames``; it keeps the motion, where an average lags), with the bandwidth chosen per
+  frame so that fast strokes are not flattened (``adapt_gamma``, see :func:`_smooth_runs`), *within*
   runs of valid frames only (and never across aligned / not aligned); frames without a hand stay NaN and invalid: nothing is invented.
 - Per-frame confidence is kept (the detector's score; 0 where there is no hand).
 """
@@ -23,6 +24,7 @@ from .types import HandObservation
 @dataclasses.dataclass(frozen=True)
 class TemporalConfig:
     sigma_frames: float = 1.5  # [frames] Gaussian weights of the local quadratic smoother; 0 = none
+    adapt_gamma: float = 1.5  # [-] γ of the per-frame bandwidth choice (ICI); 0 = the fixed sigma_frames
     max_jump_m: float = 0.15  # [m]
     window: int = 2  # neighbours each side for the outlier test
     max_gap_link_m: float = 0.25  # [m] a hand farther than this from the last is a new start
@@ -134,7 +136,7 @@ def build_track(per_frame: list[list[HandObservation]], side: str = "",
     raw = kp3.copy()
     kp3[~valid] = np.nan
     if config.sigma_frames > 0:
-        kp3 = _smooth_runs(kp3, valid, config.sigma_frames, aligned)
+        kp3 = _smooth_runs(kp3, valid, config.sigma_frames, aligned, config.adapt_gamma)
         if verts is not None:
             verts = verts + (kp3 - np.where(valid[:, None, None], raw, np.nan)).mean(axis=1, keepdims=True)
             verts[~valid] = np.nan
@@ -144,14 +146,9 @@ def build_track(per_frame: list[list[HandObservation]], side: str = "",
     return HandTrackResult(kp3, kp2, sides, conf, valid, aligned, tb, ta, verts, faces, flags)
 
 
-def _smooth_runs(x: np.ndarray, valid: np.ndarray, sigma: float, group: np.ndarray | None = None) -> np.ndarray:
-    """Gaussian over time within runs of valid frames of the same ``group`` (depth-aligned or
-    not: a hand placed by its size prior must not be averaged with depth-aligned ones)."""
-    out = x.copy()
-    F = len(valid)
-    r = max(1, int(np.ceil(3 * sigma)))
-    w = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    i = 0
+def _runs(valid: np.ndarray, group: np.ndarray | None):
+    """(start, stop) of each run of valid frames of the same ``group``."""
+    F, i = len(valid), 0
     while i < F:
         if not valid[i]:
             i += 1
@@ -159,18 +156,65 @@ def _smooth_runs(x: np.ndarray, valid: np.ndarray, sigma: float, group: np.ndarr
         j = i
         while j < F and valid[j] and (group is None or group[j] == group[i]):
             j += 1
-        seg = x[i:j]
-        for k in range(i, j):
-            lo, hi = max(i, k - r), min(j, k + r + 1)
-            if hi - lo < 4:  # too short for a local fit: left as measured
-                continue
-            tt = np.arange(lo, hi) - k
-            ww = w[lo - k + r:hi - k + r]
-            # local quadratic fit weighted by the Gaussian (Savitzky-Golay-like): removes
-            # jitter but keeps the motion (a plain average would lag behind a moving hand)
-            A = np.stack([np.ones_like(tt), tt, tt ** 2], axis=1).astype(np.float64) * np.sqrt(ww)[:, None]
-            Y = seg[lo - i:hi - i].reshape(hi - lo, -1) * np.sqrt(ww)[:, None]
-            coef = np.linalg.lstsq(A, Y, rcond=None)[0]
-            out[k] = coef[0].reshape(x.shape[1:])
+        yield i, j
         i = j
+
+
+def _local_quadratic(seg: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-weighted local quadratic fit about every frame of ``seg`` (n, ...): the estimates
+    and the variance of each relative to one raw sample's (1 where left as measured)."""
+    n = len(seg)
+    est, var = seg.copy(), np.ones(n)
+    r = max(1, int(np.ceil(3 * sigma)))
+    w = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    for k in range(n):
+        lo, hi = max(0, k - r), min(n, k + r + 1)
+        if hi - lo < 4:  # too short for a local fit: left as measured
+            continue
+        tt = (np.arange(lo, hi) - k).astype(np.float64)
+        ww = w[lo - k + r:hi - k + r]
+        # local quadratic fit weighted by the Gaussian (Savitzky-Golay-like): removes
+        # jitter but keeps the motion (a plain average would lag behind a moving hand)
+        A = np.stack([np.ones_like(tt), tt, tt ** 2], axis=1)
+        AtW = A.T * ww
+        g = np.linalg.solve(AtW @ A, AtW)[0]  # the estimate at k is g · samples
+        est[k] = np.tensordot(g, seg[lo:hi], axes=1)
+        var[k] = float(g @ g)
+    return est, var
+
+
+def _smooth_runs(x: np.ndarray, valid: np.ndarray, sigma: float, group: np.ndarray | None = None,
+                 gamma: float = 0.0) -> np.ndarray:
+    """Local quadratic smoothing within runs of valid frames of the same ``group`` (depth-aligned
+    or not: a hand placed by its size prior must not be averaged with depth-aligned ones).
+
+    ``gamma`` > 0: the bandwidth of each frame is chosen by the intersection of confidence
+    intervals (ICI, Katkovnik 1999) over the scales 0 (raw), σ/2, σ: the largest scale whose
+    interval ĉ_h ± γ·sd_h of the hand's centroid still overlaps those of all smaller scales.
+    sd_h = sqrt(v_h)·σ_n, with σ_n the centroid's noise from the median absolute second
+    difference of the run (a white noise's second difference has variance 6σ_n²). A fixed
+    bandwidth of 1.5 frames halves a fast back-and-forth stroke (a wipe of 5-7 frames a
+    stroke); the adaptive one keeps the stroke and smooths where the hand moves slowly."""
+    out = x.copy()
+    for i, j in _runs(valid, group):
+        seg = x[i:j]
+        est, var = _local_quadratic(seg, sigma)
+        if gamma <= 0 or j - i < 5:
+            out[i:j] = est
+            continue
+        scales = [(seg, np.ones(j - i)), _local_quadratic(seg, 0.5 * sigma), (est, var)]
+        c = seg.reshape(j - i, -1, 3).mean(axis=1)
+        d2 = c[2:] - 2.0 * c[1:-1] + c[:-2]
+        noise = 1.4826 * np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) / np.sqrt(6.0)
+        noise = np.maximum(noise, 1e-5)  # [m] per axis; a noiseless track keeps the finest scale
+        for k in range(j - i):
+            lo, hi, pick = np.full(3, -np.inf), np.full(3, np.inf), 0
+            for h, (e, v) in enumerate(scales):
+                ck = e[k].reshape(-1, 3).mean(axis=0)
+                half = gamma * np.sqrt(v[k]) * noise
+                lo, hi = np.maximum(lo, ck - half), np.minimum(hi, ck + half)
+                if np.any(lo > hi):
+                    break
+                pick = h
+            out[i + k] = scales[pick][0][k]
     return out

@@ -174,6 +174,7 @@ class TimingConfig:
     gridpoints_per_segment: int = 4  # [-] TOPP-RA grid points per waypoint interval
     max_retries: int = 4  # [-] limit shrink retries when a sampled value exceeds by > tolerance
     tolerance: float = 0.01  # [-] accepted relative excess over the limits (1 %)
+    position_overshoot: float = 0.01  # [rad | m] spline overshoot past a position limit clipped (ours)
 
     def __post_init__(self):
         for n in ("velocity_scale", "acceleration_limit", "acceleration_scale", "sample_dt"):

@@ -206,7 +206,8 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
 
     # TOPP-RA on the cumulative optimization time as path parameter
     s_w = np.concatenate([[0.0], np.cumsum(s2.dt)])
-    timed = time_parameterize(s2.q, robot.vlim, config.timing, s_waypoints=s_w)
+    timed = time_parameterize(s2.q, robot.vlim, config.timing, s_waypoints=s_w,
+                              position_limits=(robot.lower, robot.upper))
     seconds["toppra"] = timed.seconds
     rv, ra = timed.max_ratios()
     if rv > 1 + config.timing.tolerance or ra > 1 + config.timing.tolerance:

@@ -6,6 +6,12 @@ then finds the time-optimal speed profile under joint velocity and acceleration 
 at both ends (q̇_0 = q̇_T = 0). TOPP-RA enforces the limits at its grid points only, so the
 sampled output is checked everywhere; if any sample exceeds a limit by more than the tolerance
 (1 %), the limits are shrunk by the excess and the parameterization is repeated.
+
+A cubic spline through waypoints that rest on a joint's position limit (the planner's bounds are
+the limits themselves) overshoots it between them by about a milliradian, and a robot that checks
+its plans refuses that. With ``position_limits`` the samples are clipped to the limits when the
+overshoot is within ``TimingConfig.position_overshoot`` (the path never asked for more), and a
+larger excess is an error naming the joint.
 """
 from __future__ import annotations
 
@@ -46,9 +52,10 @@ class TimedTrajectory:
 
 
 def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig | None = None,
-                      s_waypoints=None) -> TimedTrajectory:
+                      s_waypoints=None, position_limits=None) -> TimedTrajectory:
     """TOPP-RA over the waypoints (T+1, n); ``s_waypoints`` the path parameter of each (default:
-    cumulative joint-space distance)."""
+    cumulative joint-space distance); ``position_limits`` (lower (n,), upper (n,)) clip the
+    spline's overshoot at the limits (module docstring)."""
     import toppra as ta
     import toppra.algorithm as algo
     from toppra import constraint
@@ -100,6 +107,8 @@ def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig | None = No
     else:
         raise NoSolutionFound("TOPP-RA output exceeds the joint limits after retries",
                               status="LIMITS_EXCEEDED", details={"vel_ratio": rv, "acc_ratio": ra})
+    if position_limits is not None:
+        q = _clip_overshoot(q, position_limits, cfg.position_overshoot)
     # time of each waypoint: the constant-acceleration parametrizer's own time grid,
     # dt_i = 2 (s_{i+1} - s_i) / (ṡ_i + ṡ_{i+1}), inverted at the waypoints' path parameters
     data = inst.problem_data
@@ -111,3 +120,17 @@ def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig | None = No
     return TimedTrajectory(t=t, q=q, qd=qd, qdd=qdd, waypoint_times=wt, velocity_limit=vmax,
                            acceleration_limit=amax, seconds=time.perf_counter() - t0,
                            retries=attempt)
+
+
+def _clip_overshoot(q: np.ndarray, position_limits, overshoot: float) -> np.ndarray:
+    """Samples ``q`` (K, n) clipped to the limits where they pass them by <= ``overshoot``."""
+    lo, hi = (np.asarray(v, dtype=np.float64).reshape(-1) for v in position_limits)
+    if lo.shape != (q.shape[1],) or hi.shape != (q.shape[1],):
+        raise InputError(f"position_limits: expected two ({q.shape[1]},) arrays, got {lo.shape} and {hi.shape}")
+    excess = np.maximum(q - hi, lo - q).max(axis=0)
+    if np.any(excess > overshoot):
+        j = int(np.argmax(excess))
+        raise NoSolutionFound(f"the timed path passes joint {j}'s limit by {excess[j]:.4f} "
+                              f"(> {overshoot} accepted as spline overshoot)",
+                              status="POSITION_LIMIT", details={"joint": j, "excess": float(excess[j])})
+    return np.clip(q, lo, hi)

@@ -16,6 +16,9 @@ Safety rules, all checked here:
   id, an out-of-order sequence number, a plan while another runs, or a plan from a session
   without a live heartbeat is refused with the reason.
 
+A held object follows the gripper rigidly but is never pushed through the surface under it: it
+slips up in the fingers instead (:meth:`SimFetch._carry`).
+
 Arm execution: the reference is the plan interpolated at the elapsed time (cubic Hermite); the
 joints follow it like a position servo with velocity feed-forward (an error left by the last tick
 decays as ``exp(-k dt)``), their velocity clipped to the joint limits, at the control rate.
@@ -365,7 +368,20 @@ class SimFetch:
         for i in self._fingers:
             self.q[i] = 0.5 * self.gap
         if self.attached is not None and world is not None:
-            world.objects[self.attached].T_wo = self.T_wb() @ self.T_be() @ self.T_eo
+            self._carry()
+
+    def _carry(self) -> None:
+        """The held object follows the gripper rigidly, except that it is not pushed through the
+        surface under it: pressed onto it, it slips up in the fingers (a friction grip gives way;
+        the kinematic sim has no contact forces), and the grasp offset keeps the slip."""
+        T_we = self.T_wb() @ self.T_be()
+        o = self.world.objects[self.attached]
+        T_wo = T_we @ self.T_eo
+        z = self.world.support_height(o.name, T_wo[:3, 3])
+        if T_wo[2, 3] < z:
+            T_wo[2, 3] = z
+            self.T_eo = invert(T_we) @ T_wo
+        o.T_wo = T_wo
 
     def _grasp_candidate(self):
         T_we = self.T_wb() @ self.T_be()
