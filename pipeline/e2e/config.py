@@ -52,6 +52,8 @@ class E2EConfig:
     lift_min: float = 0.01  # [m] grasp success: the object rises this much with the gripper
     base_retries: int = 1  # ours: times the closed loop may place the base again when the second look's
     #                        reference is out of reach from where the base stopped
+    first_look_base_only: bool = True  # ours: the closed loop's first look places only the base (its flags
+    #                                    are recorded; the second look's flags stop the trial)
     flag_stops: bool = True  # a flagged alignment is a stop (the operator would check it)
 
     def __post_init__(self):

@@ -59,8 +59,14 @@ def segment(folder: Path, boxes: dict[str, np.ndarray]) -> float:
 
 
 def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str, np.ndarray],
-         config: AlignConfig) -> Look:
-    """Segment, align each object (demo -> these live frames) and build the obstacle cloud."""
+         config: AlignConfig, chain_from: Look | None = None) -> Look:
+    """Segment, align each object (demo -> these live frames) and build the obstacle cloud.
+
+    ``chain_from``: an earlier look of the same scene (the closed loop's first look). An object
+    whose direct alignment fails or is flagged is then aligned to that look's frames instead,
+    which are seen from nearly the same place (the base moved < 1 m), and the two are chained:
+    ΔT_demo→now = ΔT_before→now · ΔT_demo→before; its score is the product of the two (the
+    chance that both are right, as if independent), flagged below the same threshold."""
     seconds = {"segment": segment(folder, true_masks0)}
     live = open_demo(folder, check="structure")
     lidx = select_live_frames(live, config.live_frames)
@@ -75,7 +81,30 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
             poses[n] = est.estimate(d.frames, d.masks, lv.frames, lv.masks, d.K)
         except AlignmentError as exc:
             errors[n] = exc.message if hasattr(exc, "message") else str(exc)
+        if chain_from is not None and (n in errors or poses[n].flagged):
+            chained = _chain(est, chain_from, n, live, lidx, config)
+            if chained is not None:
+                poses[n] = chained
+                errors.pop(n, None)
     seconds["align"] = time.perf_counter() - t0
     m = live.mask(names[0], 0)
     points = scene_points_b(live.depth_m(0), live.K, T_bc, m)
     return Look(Path(folder), T_bc, poses, errors, points, seconds)
+
+
+def _chain(est: FeatureEstimator, before: Look, name: str, live, lidx, config: AlignConfig) -> RelativePose | None:
+    """ΔT of ``name`` through the earlier look (see :func:`look`); None when that does not work."""
+    p0 = before.poses.get(name)
+    if p0 is None or p0.flagged:
+        return None
+    try:
+        prev = open_demo(before.folder, check="structure")
+        b = load_object_frames(prev, name, select_live_frames(prev, config.live_frames), "live")
+        lv = load_object_frames(live, name, lidx, "live")
+        p01 = est.estimate(b.frames, b.masks, lv.frames, lv.masks, b.K)
+    except AlignmentError:
+        return None
+    score = float(p0.score * p01.score)
+    return RelativePose(p01.T_delta @ p0.T_delta, score, bool(score < config.score.flag_below),
+                        {**p01.stats, "chained": True, "score_before": float(p0.score),
+                         "score_step": float(p01.score)}, p0.time_s + p01.time_s, p01.estimator)

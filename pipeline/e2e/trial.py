@@ -2,12 +2,16 @@
 
 ``hrt1`` (ours, the console's default flow):
 
-1. look: N live frames from the start pose -> masks -> ΔT per object (M x N frames) -> flag;
+1. look: N live frames from the start pose -> masks -> ΔT per object (M x N frames) -> flag
+   (only recorded: this look places the base, not the arm; ``first_look_base_only``);
 2. the live reference T_be (single-object transfer, or the dual Gaussian SLERP blend), the
    obstacle cloud from live frame 0;
 3. Stage I (base pose) -> the base driven there on odometry (with its noise);
 4. **a second look from the new pose** (closed loop): new live frames, new ΔT, the reference
    and the cloud rebuilt in the new base frame: the drift of the drive does not reach the arm;
+   an object whose alignment to the demo fails or is flagged here is aligned to the first look's
+   frames and chained through it (:func:`.perception.look`); a flagged pose is a stop (the
+   operator would check it);
 5. Stage II + TOPP-RA -> the plan's checks (limits, clearance) -> execution -> score. When the
    corrected reference is out of reach from where the base stopped (the drive's drift moved it
    past the arm's reach), Stage I places the base again for it, the base drives, the robot looks
@@ -51,14 +55,14 @@ class TrialStop(Exception):
 
 
 def _look(prep: PreparedDemo, demo: DemoFrames, sim, folder: Path, cfg: E2EConfig, noise_seed: int,
-          stage: str) -> Look:
+          stage: str, flag_stops: bool = True, chain_from: Look | None = None) -> Look:
     acfg = AlignConfig(demo_frames=cfg.align_demo_frames, live_frames=cfg.live_frames)
     folder, _, masks0 = capture(prep.plan, sim, folder, cfg.live_frames, noise_seed)
-    lk = look(demo, folder, prep.names, masks0, acfg)
+    lk = look(demo, folder, prep.names, masks0, acfg, chain_from)
     if lk.errors:
         name, why = next(iter(lk.errors.items()))
         raise TrialStop("failed", stage, f"alignment of {name} failed: {why}")
-    if cfg.flag_stops and lk.flagged:
+    if cfg.flag_stops and flag_stops and lk.flagged:
         raise TrialStop("stopped", stage, f"flagged pose of {', '.join(lk.flagged)} (the operator would check it)")
     return lk
 
@@ -111,7 +115,11 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
     workdir = Path(workdir)
     stage = "look"
     try:
-        lk = _look(prep, demo, sim, workdir / "look0", cfg, placement.seed * 10 + 1, "look")
+        # the closed loop's first look only places the base: the arm's plan comes from the second
+        # look, and that one must pass the check (a flag here is recorded, not a stop)
+        lk = _look(prep, demo, sim, workdir / "look0", cfg, placement.seed * 10 + 1, "look",
+                   flag_stops=not (method == "hrt1" and cfg.first_look_base_only))
+        row["flagged_first_look"] = lk.flagged
         sec["segment"], sec["align"] = lk.seconds["segment"], lk.seconds["align"]
         row["scores"] = {n: float(p.score) for n, p in lk.poses.items()}
         stage = "reference"
@@ -141,8 +149,9 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             raise TrialStop("failed", stage, f"the base did not reach its goal in {cfg.drive_timeout:.0f} s")
         if method == "hrt1":
             stage = "look_again"
-            lk2 = _look(prep, demo, sim, workdir / "look1", cfg, placement.seed * 10 + 2, stage)
+            lk2 = _look(prep, demo, sim, workdir / "look1", cfg, placement.seed * 10 + 2, stage, chain_from=lk)
             sec["segment2"], sec["align2"] = lk2.seconds["segment"], lk2.seconds["align"]
+            row["chained"] = [n for n, p in lk2.poses.items() if p.stats.get("chained")]
             T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
             points2 = lk2.points_b
             T_w_frame = sim.T_wb()  # the frame the reference was perceived in, truly
@@ -180,7 +189,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
                                                           (invert(T_wb_then) @ sim.T_wb())[:2, 3]))})
             stage = "look_again"
             lk2 = _look(prep, demo, sim, workdir / f"look{1 + row['base_retries']}", cfg,
-                        placement.seed * 10 + 2 + row["base_retries"], stage)
+                        placement.seed * 10 + 2 + row["base_retries"], stage, chain_from=lk)
             sec["align2"] += lk2.seconds["align"]
             sec["stage1"] += float(p1.seconds.get("stage1", 0.0))
             T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
