@@ -510,8 +510,13 @@ def run_import_bag(ctx: JobContext) -> dict:
     ctx.progress(0.05, f"reading {bag.name}")
     report = import_bag(bag, out, cfg, progress=lambda d, n: ctx.progress(0.1 + 0.85 * d / max(n, 1),
                                                                           f"frame {d}/{n}"))
+    # an upload the console stored only for this job goes once the demo holds its frames (a failed
+    # import keeps it, so the job can be rerun); a bag named by path elsewhere is the user's
+    removed = bag.resolve().parent == (ctx.data / "uploads").resolve()
+    if removed:
+        bag.unlink(missing_ok=True)
     return {"demo": ctx.inputs["name"], "report": dataclasses.asdict(report) if dataclasses.is_dataclass(report)
-            else str(report)}
+            else str(report), "upload_removed": removed}
 
 
 def run_selftest(ctx: JobContext) -> dict:

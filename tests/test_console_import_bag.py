@@ -3,6 +3,8 @@ the helpers of test_bag_import) -> an import job -> a new demo listed; a corrupt
 without the asked-for topic -> the job's clear error, nothing created, nothing lost."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 httpx = pytest.importorskip("httpx")
@@ -44,6 +46,8 @@ def test_bag_upload_becomes_a_demo(con, cl, tmp_path):
     demo = open_demo(con.config.data / "demos" / "from-bag", check="full")
     assert demo.rgb(0).shape == (H, W, 3)
     assert cl.get("/api/demos/from-bag/frames/0/overlay.jpg").status_code == 200
+    # the stored upload goes once the demo holds its frames
+    assert job["result"]["upload_removed"] is True and not Path(job["inputs"]["bag"]).exists()
     r = upload(cl, bag.read_bytes(), "fetch.bag", name="from-bag")  # the name is taken
     assert r.status_code == 409 and "already exists" in r.json()["detail"]
 
@@ -58,6 +62,7 @@ def test_corrupt_bag_and_missing_topic_are_clear_errors(con, cl, tmp_path):
     r = upload(cl, bag.read_bytes(), "fetch.bag", name="wrongtopic", rgb_topic="/nope/image_raw")
     job = con.console.jobs.wait(r.json()["job"]["id"], 60)
     assert job["status"] == "failed" and "/nope/image_raw" in job["error"], job["error"]
+    assert Path(job["inputs"]["bag"]).is_file()  # a failed import keeps the upload for a rerun
     after = {x["name"] for x in cl.get("/api/demos").json()}
     assert after == before  # no half-imported demo, nothing lost
     assert not (con.config.data / "demos" / "broken").exists()
