@@ -482,11 +482,14 @@ def run_plan_joints(ctx: JobContext) -> dict:
     ctx.progress(1.0, "trajectory optimized")
     s = data["solver"]
     checks = {"status": s["status"], "limits_ok": max(s["timed_max_ratios"]) <= 1.02,  # the robot accepts 2 % over
-              "collision_ok": s["min_clearance_m"] is None or s["min_clearance_m"] > -1e-3}
+              "collision_ok": s["min_clearance_m"] is None or s["min_clearance_m"] > -1e-3,
+              # the straight move from the arm's joints to the standoff, which execution runs first
+              "lead_in_ok": all(v is None or v > -1e-3 for v in (s.get("lead_in_clearance_m"),
+                                                                  s.get("lead_in_self_distance_m")))}
     return {"plan": "plan_stage2.json", "seconds": time.perf_counter() - t0, "metrics": data["metrics"],
             "solver": s, "duration_s": data["timed"]["t"][-1], "checks": checks, "closed_loop": closed,
             "reference": "reference_look2.npz" if closed else "reference.npz", "warnings": warnings,
-            "passed": bool(checks["limits_ok"] and checks["collision_ok"])}
+            "passed": bool(checks["limits_ok"] and checks["collision_ok"] and checks["lead_in_ok"])}
 
 
 # ----------------------------------------------------------------------------- import

@@ -173,6 +173,14 @@ def test_toppra_clips_spline_overshoot_at_position_limits():
         time_parameterize(Q, np.ones(2), position_limits=(lo, hi - np.array([0.05, 0.0])))
     with pytest.raises(InputError, match="position_limits"):
         time_parameterize(Q, np.ones(2), position_limits=(lo[:1], hi))
+    # a cubic that swings far past the limit (a sharp turn, close path parameters) is retimed
+    # on a monotone path, which stays within the waypoints' range
+    Q2 = np.stack([[0.0, 1.5, 1.6, 1.5, 0.0], np.linspace(0, 0.5, 5)], 1)
+    s2 = np.array([0.0, 0.1, 1.0, 1.9, 2.0])
+    assert time_parameterize(Q2, np.ones(2), s_waypoints=s2).q[:, 0].max() > 2.0
+    tr2 = time_parameterize(Q2, np.ones(2), s_waypoints=s2, position_limits=(-np.full(2, 2.0), np.array([1.6, 2.0])))
+    assert tr2.q[:, 0].max() <= 1.6 and max(tr2.max_ratios()) <= 1.01
+    np.testing.assert_allclose(tr2.q[-1], Q2[-1], atol=1e-9)
 
 
 @pytest.mark.parametrize("bad, match", [
@@ -303,3 +311,18 @@ def test_warm_start_unwraps_continuous_joints(robot):
     u = unwrap_toward(q, ref, robot.lower, robot.upper)
     np.testing.assert_allclose(u, [0.1, 0.2, 3.0 - 2 * np.pi, 0.3, -3.0 + 2 * np.pi, 0.4, 6.0 - 2 * np.pi])
     np.testing.assert_allclose(robot.kin.fk(u[None]), robot.kin.fk(q[None]), atol=1e-12)
+
+
+def test_lead_in_to_the_standoff_is_collision_checked(robot):
+    T = hand_like_reference(30)
+    free = plan(PlanRequest.build(T), "hrt1", fixed_base=True, robot=robot)
+    d = free.to_json()["solver"]
+    assert d["lead_in_clearance_m"] is None and d["lead_in_self_distance_m"] > 0  # no scene: self only
+    # a blob where the straight move from the start joints to the standoff puts the wrist midway
+    q_mid = 0.5 * (robot.neutral_arm() + free.q_waypoints[0])
+    p_mid = robot.kin.fk(q_mid[None])[0][:3, 3]
+    blob = p_mid + np.random.default_rng(0).normal(0.0, 0.01, (300, 3))
+    res = plan(PlanRequest.build(T, points_b=blob), "hrt1", fixed_base=True, robot=robot)
+    s = res.to_json()["solver"]
+    assert s["lead_in_clearance_m"] < -0.01  # the lead-in passes through it ...
+    assert s["min_clearance_m"] > s["lead_in_clearance_m"]  # ... the optimised path less so

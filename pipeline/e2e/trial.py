@@ -93,6 +93,10 @@ def _checks(res, collision: bool = True) -> tuple[bool, str]:
     c = d["min_clearance_m"]
     if collision and c is not None and c < -1e-3:
         return False, f"the arm would collide with the scene (clearance {c * 1000:.1f} mm)"
+    lead = [v for v in (d.get("lead_in_clearance_m"), d.get("lead_in_self_distance_m")) if v is not None]
+    if collision and lead and min(lead) < -1e-3:
+        return False, (f"the move from the arm's current joints to the standoff would collide "
+                       f"(clearance {min(lead) * 1000:.1f} mm)")
     return True, ""
 
 

@@ -59,6 +59,10 @@ class Stage2Result:
     min_clearance: float  # [m] min sphere-surface distance to the scene (inf without scene)
     min_self_distance: float  # [m] min checked self-collision sphere distance
     stats: SolverStats
+    # the lead-in: the straight joint-space move from q_start to the standoff q_0 that execution
+    # runs first (not an optimised segment), checked on LEAD_IN_SAMPLES configurations
+    lead_in_clearance: float = float("inf")  # [m] min scene clearance along it
+    lead_in_self_distance: float = float("inf")  # [m] min self distance along it
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,8 @@ class Plan:
                 "timed_max_ratios": list(self.timed.max_ratios()),
                 "min_clearance_m": _finite(s2.min_clearance),
                 "min_self_distance_m": _finite(s2.min_self_distance),
+                "lead_in_clearance_m": _finite(s2.lead_in_clearance),
+                "lead_in_self_distance_m": _finite(s2.lead_in_self_distance),
             },
             "metrics": self.metrics.to_dict(),
         }

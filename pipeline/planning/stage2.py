@@ -59,6 +59,7 @@ from .result import PlanStatus, SolverStats, Stage2Result
 from .spheres import RobotSpheres
 
 log = logging.getLogger(__name__)
+LEAD_IN_SAMPLES = 16  # configurations checked along the move from q_start to the standoff
 
 
 @dataclass
@@ -569,9 +570,11 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
         status = PlanStatus.SUCCESS
     stats = SolverStats(iterations=iters, seconds=seconds, cost=float(cost), converged=converged,
                         message=f"warm start {t_warm * 1e3:.1f} ms", cost_terms=terms)
+    lead_scene, lead_self = prob.clearances(np.linspace(np.asarray(q_start, dtype=np.float64), Q[0], LEAD_IN_SAMPLES))
     result = Stage2Result(status=status, q=Q, qd=qd, dt=dt, T_target=T_target, trans_err=et,
                           rot_err=er, max_vel_ratio=vel_ratio, min_clearance=scene,
-                          min_self_distance=selfd, stats=stats)
+                          min_self_distance=selfd, stats=stats, lead_in_clearance=lead_scene,
+                          lead_in_self_distance=lead_self)
     if raise_on_failure and status in (PlanStatus.UNREACHABLE, PlanStatus.COLLISION):
         nodes = unreached if status == PlanStatus.UNREACHABLE else np.array([], dtype=int)
         ref = _node_to_ref(nodes, ref_indices)

@@ -10,8 +10,10 @@ sampled output is checked everywhere; if any sample exceeds a limit by more than
 A cubic spline through waypoints that rest on a joint's position limit (the planner's bounds are
 the limits themselves) overshoots it between them by about a milliradian, and a robot that checks
 its plans refuses that. With ``position_limits`` the samples are clipped to the limits when the
-overshoot is within ``TimingConfig.position_overshoot`` (the path never asked for more), and a
-larger excess is an error naming the joint.
+overshoot is within ``TimingConfig.position_overshoot`` (the path never asked for more). Where
+the cubic swings further (sharp turns at close path parameters), the piece is timed again on a
+monotone piecewise cubic (PCHIP), which stays between neighbouring waypoints; an excess left
+then (waypoints outside the limits) is an error naming the joint.
 """
 from __future__ import annotations
 
@@ -57,8 +59,6 @@ def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig | None = No
     cumulative joint-space distance); ``position_limits`` (lower (n,), upper (n,)) clip the
     spline's overshoot at the limits (module docstring)."""
     import toppra as ta
-    import toppra.algorithm as algo
-    from toppra import constraint
 
     cfg = cfg or TimingConfig()
     t0 = time.perf_counter()
@@ -82,33 +82,19 @@ def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig | None = No
                                seconds=time.perf_counter() - t0, retries=0)
     s_k, Q_k = s[keep], Q[keep]
     s_k = (s_k - s_k[0]) / (s_k[-1] - s_k[0])
-    path = ta.SplineInterpolator(s_k, Q_k, bc_type="clamped")
     n_grid = int(min(2000, max(100, cfg.gridpoints_per_segment * len(s_k))))
     grid = np.linspace(0.0, 1.0, n_grid)
-    scale_v, scale_a = 1.0, 1.0
-    for attempt in range(cfg.max_retries + 1):
-        pc_vel = constraint.JointVelocityConstraint(np.stack([-vmax * scale_v, vmax * scale_v], 1))
-        pc_acc = constraint.JointAccelerationConstraint(np.stack([-amax * scale_a, amax * scale_a], 1))
-        inst = algo.TOPPRA([pc_vel, pc_acc], path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
-        traj = inst.compute_trajectory(0.0, 0.0)
-        if traj is None:
-            raise NoSolutionFound("TOPP-RA found no feasible time parameterization",
-                                  status=str(inst.problem_data.return_code))
-        K = max(2, int(np.ceil(traj.duration / cfg.sample_dt)) + 1)
-        t = np.linspace(0.0, traj.duration, K)
-        q, qd, qdd = traj(t), traj(t, 1), traj(t, 2)
-        rv = float(np.max(np.abs(qd) / vmax))
-        ra = float(np.max(np.abs(qdd) / amax))
-        if rv <= 1.0 + cfg.tolerance and ra <= 1.0 + cfg.tolerance:
-            break
-        log.debug("TOPP-RA sample exceeds limits (v %.4f, a %.4f); shrinking", rv, ra)
-        scale_v /= max(rv, 1.0) * 1.002
-        scale_a /= max(ra, 1.0) * 1.002
-    else:
-        raise NoSolutionFound("TOPP-RA output exceeds the joint limits after retries",
-                              status="LIMITS_EXCEEDED", details={"vel_ratio": rv, "acc_ratio": ra})
+    inst, t, q, qd, qdd, attempt = _toppra(ta.SplineInterpolator(s_k, Q_k, bc_type="clamped"), grid, vmax, amax, cfg)
     if position_limits is not None:
-        q = _clip_overshoot(q, position_limits, cfg.position_overshoot)
+        try:
+            q = _clip_overshoot(q, position_limits, cfg.position_overshoot)
+        except NoSolutionFound:
+            # the cubic swings past a limit between waypoints (sharp turns close together): a
+            # monotone piecewise cubic never leaves the waypoints' range (C1 only, so TOPP-RA's
+            # sampled acceleration is checked and shrunk like any other)
+            log.debug("cubic path overshoots a position limit; retiming on a PCHIP path")
+            inst, t, q, qd, qdd, attempt = _toppra(_PchipPath(s_k, Q_k), grid, vmax, amax, cfg)
+            q = _clip_overshoot(q, position_limits, cfg.position_overshoot)
     # time of each waypoint: the constant-acceleration parametrizer's own time grid,
     # dt_i = 2 (s_{i+1} - s_i) / (ṡ_i + ṡ_{i+1}), inverted at the waypoints' path parameters
     data = inst.problem_data
@@ -134,3 +120,60 @@ def _clip_overshoot(q: np.ndarray, position_limits, overshoot: float) -> np.ndar
                               f"(> {overshoot} accepted as spline overshoot)",
                               status="POSITION_LIMIT", details={"joint": j, "excess": float(excess[j])})
     return np.clip(q, lo, hi)
+
+
+def _toppra(path, grid: np.ndarray, vmax: np.ndarray, amax: np.ndarray, cfg: TimingConfig):
+    """TOPP-RA on ``path`` with the limits shrunk until the sampled output keeps them (module
+    docstring): (instance, t, q, q̇, q̈, retries)."""
+    import toppra.algorithm as algo
+    from toppra import constraint
+
+    scale_v, scale_a = 1.0, 1.0
+    for attempt in range(cfg.max_retries + 1):
+        pc_vel = constraint.JointVelocityConstraint(np.stack([-vmax * scale_v, vmax * scale_v], 1))
+        pc_acc = constraint.JointAccelerationConstraint(np.stack([-amax * scale_a, amax * scale_a], 1))
+        inst = algo.TOPPRA([pc_vel, pc_acc], path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
+        traj = inst.compute_trajectory(0.0, 0.0)
+        if traj is None:
+            raise NoSolutionFound("TOPP-RA found no feasible time parameterization",
+                                  status=str(inst.problem_data.return_code))
+        K = max(2, int(np.ceil(traj.duration / cfg.sample_dt)) + 1)
+        t = np.linspace(0.0, traj.duration, K)
+        q, qd, qdd = traj(t), traj(t, 1), traj(t, 2)
+        rv = float(np.max(np.abs(qd) / vmax))
+        ra = float(np.max(np.abs(qdd) / amax))
+        if rv <= 1.0 + cfg.tolerance and ra <= 1.0 + cfg.tolerance:
+            return inst, t, q, qd, qdd, attempt
+        log.debug("TOPP-RA sample exceeds limits (v %.4f, a %.4f); shrinking", rv, ra)
+        scale_v /= max(rv, 1.0) * 1.002
+        scale_a /= max(ra, 1.0) * 1.002
+    raise NoSolutionFound("TOPP-RA output exceeds the joint limits after retries",
+                          status="LIMITS_EXCEEDED", details={"vel_ratio": rv, "acc_ratio": ra})
+
+
+class _PchipPath:
+    """A geometric path for TOPP-RA through the waypoints by monotone piecewise cubics (SciPy's
+    PCHIP, per joint): within each interval it stays between the two waypoints."""
+
+    def __init__(self, s: np.ndarray, Q: np.ndarray):
+        from scipy.interpolate import PchipInterpolator
+
+        # duck-typed as toppra's AbstractGeometricPath (TOPP-RA uses only these members)
+        self._f = PchipInterpolator(s, Q, axis=0)
+        self._d = [self._f, self._f.derivative(1), self._f.derivative(2)]
+        self._s, self._Q = s, Q
+
+    def __call__(self, path_positions, order: int = 0) -> np.ndarray:
+        return self._d[order](path_positions)
+
+    @property
+    def dof(self) -> int:
+        return int(self._Q.shape[1])
+
+    @property
+    def path_interval(self) -> np.ndarray:
+        return np.array([self._s[0], self._s[-1]])
+
+    @property
+    def waypoints(self):
+        return self._s, self._Q
