@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import HRT1Error
+from pipeline.errors import HRT1Error, InputError
 
 from .store import Store, new_id
 
@@ -723,7 +723,11 @@ class Executions:
         hi = np.array([robot.model.upper[n] for n in names])
         timing = TimingConfig()  # the planner's (its default PlanConfig)
         steps: list[dict] = [{"kind": "gripper", "closed": bool(closed[0]), "waypoint": 0, "dwell": 0.0}]
-        for k, piece in enumerate(gripper_pieces(Q, closed, s, q_start=q_now)):
+        try:
+            pieces = gripper_pieces(Q, closed, s, q_start=q_now, lead_in=data.get("lead_in_q"))
+        except InputError as exc:
+            raise ExecutionError(f"{exc}; nothing was sent", 409) from None
+        for k, piece in enumerate(pieces):
             if piece.moves:
                 try:
                     timed = time_parameterize(piece.q, vlim, timing, s_waypoints=piece.s,

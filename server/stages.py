@@ -451,6 +451,7 @@ def run_plan_joints(ctx: JobContext) -> dict:
     the new base frame by the odometry's ``inputs.T_new_old`` (odometry drift goes into the arm's
     trajectory)."""
     from pipeline.planning import plan
+    from pipeline.planning.result import lead_in_ok
 
     inp = ctx.inputs
     exdir = ctx.execution_dir()
@@ -484,8 +485,7 @@ def run_plan_joints(ctx: JobContext) -> dict:
     checks = {"status": s["status"], "limits_ok": max(s["timed_max_ratios"]) <= 1.02,  # the robot accepts 2 % over
               "collision_ok": s["min_clearance_m"] is None or s["min_clearance_m"] > -1e-3,
               # the straight move from the arm's joints to the standoff, which execution runs first
-              "lead_in_ok": all(v is None or v > -1e-3 for v in (s.get("lead_in_clearance_m"),
-                                                                  s.get("lead_in_self_distance_m")))}
+              "lead_in_ok": lead_in_ok(s)}
     return {"plan": "plan_stage2.json", "seconds": time.perf_counter() - t0, "metrics": data["metrics"],
             "solver": s, "duration_s": data["timed"]["t"][-1], "checks": checks, "closed_loop": closed,
             "reference": "reference_look2.npz" if closed else "reference.npz", "warnings": warnings,

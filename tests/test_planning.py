@@ -313,16 +313,57 @@ def test_warm_start_unwraps_continuous_joints(robot):
     np.testing.assert_allclose(robot.kin.fk(u[None]), robot.kin.fk(q[None]), atol=1e-12)
 
 
-def test_lead_in_to_the_standoff_is_collision_checked(robot):
+def _path_clearance(robot, Q, points, per_segment=8):
+    from scipy.spatial import cKDTree
+
+    Q = np.asarray(Q)
+    w = np.linspace(0.0, 1.0, per_segment, endpoint=False)
+    dense = np.vstack([(Q[:-1, None] * (1 - w)[None, :, None] + Q[1:, None] * w[None, :, None]).reshape(-1, Q.shape[1]),
+                       Q[-1:]])
+    G, _, _ = robot.kin.joint_frames(dense)
+    C = robot.spheres.centers(G)
+    d, _ = cKDTree(points).query(C.reshape(-1, 3))
+    return float((d.reshape(C.shape[:2]) - robot.spheres.radius[None]).min())
+
+
+def test_lead_in_to_the_standoff_is_planned_around_the_scene(robot):
     T = hand_like_reference(30)
     free = plan(PlanRequest.build(T), "hrt1", fixed_base=True, robot=robot)
-    d = free.to_json()["solver"]
-    assert d["lead_in_clearance_m"] is None and d["lead_in_self_distance_m"] > 0  # no scene: self only
+    d = free.to_json()
+    assert d["solver"]["lead_in_clearance_m"] is None and d["solver"]["lead_in_self_distance_m"] > 0
+    q0 = robot.neutral_arm()
+    np.testing.assert_allclose(d["lead_in_q"][0], q0)
+    np.testing.assert_allclose(d["lead_in_q"][-1], free.q_waypoints[0])
     # a blob where the straight move from the start joints to the standoff puts the wrist midway
-    q_mid = 0.5 * (robot.neutral_arm() + free.q_waypoints[0])
+    q_mid = 0.5 * (q0 + free.q_waypoints[0])
     p_mid = robot.kin.fk(q_mid[None])[0][:3, 3]
     blob = p_mid + np.random.default_rng(0).normal(0.0, 0.01, (300, 3))
     res = plan(PlanRequest.build(T, points_b=blob), "hrt1", fixed_base=True, robot=robot)
-    s = res.to_json()["solver"]
-    assert s["lead_in_clearance_m"] < -0.01  # the lead-in passes through it ...
-    assert s["min_clearance_m"] > s["lead_in_clearance_m"]  # ... the optimised path less so
+    straight = np.stack([q0, res.q_waypoints[0]])
+    assert _path_clearance(robot, straight, blob, 16) < -0.01  # the straight move goes through it
+    lead = np.asarray(res.to_json()["lead_in_q"])
+    np.testing.assert_allclose(lead[0], q0, atol=1e-9)
+    np.testing.assert_allclose(lead[-1], res.q_waypoints[0], atol=1e-9)
+    assert _path_clearance(robot, lead, blob) >= -1e-3  # the planned lead-in goes around it
+    assert res.to_json()["solver"]["lead_in_clearance_m"] >= -1e-3
+
+
+def test_pieces_follow_the_lead_in_and_refuse_a_moved_arm():
+    from pipeline.planning.segments import gripper_pieces
+
+    Q = np.zeros((4, 2)) + [[1.0, 1.0]]
+    lead = np.array([[0.0, 0.0], [0.5, 0.8], [1.0, 1.0]])
+    pieces = gripper_pieces(Q, np.zeros(4, bool), q_start=np.array([0.001, 0.0]), lead_in=lead)
+    np.testing.assert_allclose(pieces[0].q, [[0.001, 0.0], [0.5, 0.8], [1.0, 1.0]])
+    assert list(pieces[0].rows) == [-1, -1, 0]
+    with pytest.raises(InputError, match="moved since the plan"):
+        gripper_pieces(Q, np.zeros(4, bool), q_start=np.array([0.3, 0.0]), lead_in=lead)
+
+
+@pytest.mark.parametrize("start, path, ok", [(-0.04, -0.036, True), (-0.04, -0.06, False), (0.1, -0.002, False),
+                                             (0.1, 0.02, True), (None, -0.0005, True)])
+def test_lead_in_may_not_go_deeper_than_it_starts(start, path, ok):
+    from pipeline.planning.result import lead_in_ok
+
+    assert lead_in_ok({"lead_in_clearance_m": path, "lead_in_self_distance_m": None,
+                       "lead_in_start_clearance_m": start}) is ok

@@ -51,7 +51,10 @@ class E2EConfig:
     path_tol: float = 0.05  # [m] the carried object's path vs the ideal one ("did what the demo did")
     lift_min: float = 0.01  # [m] grasp success: the object rises this much with the gripper
     base_retries: int = 1  # ours: times the closed loop may place the base again when the second look's
-    #                        reference is out of reach from where the base stopped
+    #                        reference is out of reach from where the base stopped, or reached only by
+    #                        giving way by more than:
+    replace_max_trans: float = 0.01  # [m] ours: the plan's largest position deviation from its reference
+    replace_max_rot: float = 0.1  # [rad] ours: and the largest rotation deviation
     first_look_base_only: bool = True  # ours: the closed loop's first look places only the base (its flags
     #                                    are recorded; the second look's flags stop the trial)
     flag_stops: bool = True  # a flagged alignment is a stop (the operator would check it)

@@ -129,7 +129,7 @@ def _piece(q: np.ndarray, vlim: np.ndarray, timing, s, limits):
 
 def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, vlim: np.ndarray, *,
                  dwell: float, open_gap: float = 0.1, timing=None, plan_prefix: str = "e2e",
-                 s_waypoints: np.ndarray | None = None) -> ExecResult:
+                 s_waypoints: np.ndarray | None = None, lead_in: np.ndarray | None = None) -> ExecResult:
     """Run the waypoints (T+1, 7) on the robot (module docstring); ``closed`` (T+1,) per waypoint.
 
     ``s_waypoints`` (T+1,): the path parameter of the waypoints, as the planner times them (its
@@ -151,7 +151,7 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
     # pieces (pipeline.planning.segments): [current -> waypoint 0], then cut where the gripper
     # state changes: the arm arrives at rest at the switching waypoint, the gripper moves, then
     # the next piece starts
-    pieces = gripper_pieces(Q, closed, s_waypoints, q_start=sim.q[cols])
+    pieces = gripper_pieces(Q, closed, s_waypoints, q_start=sim.q[cols], lead_in=lead_in)
     wp_times = np.full(len(Q), np.nan)
     for seq, piece in enumerate(pieces, 1):
         t0 = clock.t

@@ -14,7 +14,8 @@
    operator would check it);
 5. Stage II + TOPP-RA -> the plan's checks (limits, clearance) -> execution -> score. When the
    corrected reference is out of reach from where the base stopped (the drive's drift moved it
-   past the arm's reach), Stage I places the base again for it, the base drives, the robot looks
+   past the arm's reach), or reached only by giving way (``replace_max_trans`` / ``_rot``), Stage I
+   places the base again for it, the base drives, the robot looks
    once more, and Stage II plans from that look (at most ``base_retries`` times).
 
 ``hrt1_open``: the same without step 4 (the paper): Stage II tracks the first look's reference
@@ -93,11 +94,22 @@ def _checks(res, collision: bool = True) -> tuple[bool, str]:
     c = d["min_clearance_m"]
     if collision and c is not None and c < -1e-3:
         return False, f"the arm would collide with the scene (clearance {c * 1000:.1f} mm)"
-    lead = [v for v in (d.get("lead_in_clearance_m"), d.get("lead_in_self_distance_m")) if v is not None]
-    if collision and lead and min(lead) < -1e-3:
+    from ..planning.result import lead_in_ok
+
+    ls, lo = d.get("lead_in_clearance_m"), d.get("lead_in_self_distance_m")
+    if collision and not lead_in_ok(d):
+        mm = lambda v: "-" if v is None else f"{v * 1000:.1f} mm"  # noqa: E731
         return False, (f"the move from the arm's current joints to the standoff would collide "
-                       f"(clearance {min(lead) * 1000:.1f} mm)")
+                       f"(scene clearance {mm(ls)}, self distance {mm(lo)})")
     return True, ""
+
+
+def _poor_plan(p, cfg: E2EConfig) -> str:
+    """Why the Stage II plan ``p`` only reaches its reference by giving way ("" when it does not)."""
+    m = p.metrics
+    if m.max_trans > cfg.replace_max_trans or m.max_rot > cfg.replace_max_rot:
+        return f"gives way by up to {m.max_trans * 1000:.0f} mm / {m.max_rot:.2f} rad"
+    return ""
 
 
 def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method: str, cfg: E2EConfig,
@@ -168,20 +180,29 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         stage = "plan_joints"
         while True:
             req2, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
+            retry = method == "hrt1" and row["base_retries"] < cfg.base_retries
             try:
                 p2 = plan(req2, method="ik" if method == "ditto" else "hrt1", fixed_base=True)
-                break
+                why = _poor_plan(p2, cfg)
+                if not (retry and why):
+                    break
             except NoSolutionFound as exc:
-                if method != "hrt1" or exc.status != "unreachable" or row["base_retries"] >= cfg.base_retries:
+                if not (retry and exc.status == "unreachable"):
                     raise TrialStop("failed", stage, str(exc)) from None
-            # closed loop: the corrected reference is out of reach from where the base stopped
-            # (the drive's drift): place the base again for it, drive, look again
+                p2, why = None, "out of reach"
+            # closed loop: the corrected reference is out of reach, or only reached by giving way,
+            # from where the base stopped (the drive's drift): place the base again for it,
+            # drive, look again
             row["base_retries"] += 1
+            row.setdefault("replaced_because", []).append(why)
             stage = "plan_base_again"
             req, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
             try:
                 p1 = plan(req, method="hrt1", fixed_base=False)
             except NoSolutionFound as exc:
+                if p2 is not None:  # keep the plan we have: it is valid, if not as close
+                    stage = "plan_joints"
+                    break
                 raise TrialStop("failed", stage, str(exc)) from None
             stage = "drive_again"
             T_wb_then = sim.T_wb()
@@ -211,7 +232,8 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         stage = "execute"
         clock.log = Log()
         s_w = np.concatenate([[0.0], np.cumsum(p2.stage2.dt)])
-        ex = execute_plan(clock, p2.q_waypoints, p2.gripper_closed, robot.vlim, dwell=cfg.grasp_dwell, s_waypoints=s_w)
+        ex = execute_plan(clock, p2.q_waypoints, p2.gripper_closed, robot.vlim, dwell=cfg.grasp_dwell, s_waypoints=s_w,
+                          lead_in=p2.stage2.q_lead_in)
         log = clock.log.arrays()
         row["executed_s"] = ex.seconds
         row["tracking"] = tracking(log, ex.waypoint_times, p2.stage2.T_target, T_w_frame)

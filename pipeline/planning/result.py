@@ -59,10 +59,12 @@ class Stage2Result:
     min_clearance: float  # [m] min sphere-surface distance to the scene (inf without scene)
     min_self_distance: float  # [m] min checked self-collision sphere distance
     stats: SolverStats
-    # the lead-in: the straight joint-space move from q_start to the standoff q_0 that execution
-    # runs first (not an optimised segment), checked on LEAD_IN_SAMPLES configurations
+    # the lead-in: the move from q_start to the standoff q_0 that execution runs first, planned
+    # around the scene by :func:`.stage2.solve_lead_in` and checked along its path
     lead_in_clearance: float = float("inf")  # [m] min scene clearance along it
     lead_in_self_distance: float = float("inf")  # [m] min self distance along it
+    lead_in_start_clearance: float = float("inf")  # [m] min(scene, self) at q_start itself
+    q_lead_in: np.ndarray | None = None  # (L, 7) the planned lead-in, q_start .. q_0 (None: the straight move)
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,8 @@ class Plan:
             "base": {"x": float(self.base[0]), "y": float(self.base[1]), "theta": float(self.base[2])},
             "torso_lift": float(self.torso_lift),
             "q_waypoints": np.asarray(self.q_waypoints).tolist(),
+            # the planned move from the start joints to the standoff (waypoint 0), run first
+            "lead_in_q": None if s2.q_lead_in is None else np.asarray(s2.q_lead_in).tolist(),
             "kept_indices": [int(i) for i in self.kept_indices],
             "dropped": [{"index": int(i), "reason": r} for i, r in self.dropped],
             "gripper_closed": [bool(g) for g in self.gripper_closed],
@@ -108,6 +112,7 @@ class Plan:
                 "min_self_distance_m": _finite(s2.min_self_distance),
                 "lead_in_clearance_m": _finite(s2.lead_in_clearance),
                 "lead_in_self_distance_m": _finite(s2.lead_in_self_distance),
+                "lead_in_start_clearance_m": _finite(s2.lead_in_start_clearance),
             },
             "metrics": self.metrics.to_dict(),
         }
@@ -115,3 +120,14 @@ class Plan:
 
 def _finite(x: float):
     return float(x) if np.isfinite(x) else None
+
+
+def lead_in_ok(solver: dict, tol: float = 1e-3) -> bool:
+    """The plan's lead-in check on its JSON ``solver`` fields: no deeper into the scene or the
+    robot than the start configuration already is (and clear where the start is clear)."""
+    path = [v for v in (solver.get("lead_in_clearance_m"), solver.get("lead_in_self_distance_m")) if v is not None]
+    if not path:
+        return True
+    start = solver.get("lead_in_start_clearance_m")
+    floor = min(0.0, start) if start is not None else 0.0
+    return min(path) >= floor - tol

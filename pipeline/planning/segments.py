@@ -45,9 +45,12 @@ def switch_rows(closed) -> list[int]:
     return [i for i in range(1, len(c)) if c[i] != c[i - 1]]
 
 
-def gripper_pieces(q_waypoints, closed, s=None, q_start=None) -> list[Piece]:
+def gripper_pieces(q_waypoints, closed, s=None, q_start=None, lead_in=None, lead_in_tol: float = 0.02) -> list[Piece]:
     """The plan ``q_waypoints`` (T+1, n) with ``closed`` (T+1,) cut at its gripper switches
-    (module docstring); with ``q_start`` (n,) a first piece [q_start, q_0] (its ``s`` None)."""
+    (module docstring); with ``q_start`` (n,) a first piece [q_start, q_0] (its ``s`` None),
+    along the plan's ``lead_in`` (L, n) (from the start joints it was planned from to q_0) when
+    ``q_start`` is within ``lead_in_tol`` [rad] of where it starts (else an error: the arm has
+    moved since the plan was made, and the straight move was never checked)."""
     Q = np.asarray(q_waypoints, float)
     c = np.asarray(closed, bool)
     if Q.ndim != 2 or len(Q) < 1:
@@ -63,7 +66,17 @@ def gripper_pieces(q_waypoints, closed, s=None, q_start=None) -> list[Piece]:
         q0 = np.asarray(q_start, float).reshape(1, -1)
         if q0.shape[1] != Q.shape[1]:
             raise InputError(f"q_start: expected ({Q.shape[1]},), got {np.shape(q_start)}")
-        out.append(Piece(np.vstack([q0, Q[:1]]), None, np.array([-1, 0]), None))
+        if lead_in is None:
+            out.append(Piece(np.vstack([q0, Q[:1]]), None, np.array([-1, 0]), None))
+        else:
+            L = np.asarray(lead_in, float)
+            if L.ndim != 2 or L.shape[1] != Q.shape[1] or len(L) < 2:
+                raise InputError(f"lead_in: expected (L >= 2, {Q.shape[1]}), got {L.shape}")
+            off = float(np.max(np.abs(L[0] - q0[0])))
+            if off > lead_in_tol:
+                raise InputError(f"the arm is {off:.3f} rad away from the joints the plan's lead-in starts at "
+                                 "(it moved since the plan was made): plan again from where it is")
+            out.append(Piece(np.vstack([q0, L[1:-1], Q[:1]]), None, np.r_[np.full(len(L) - 1, -1), 0], None))
     cuts = sorted({0, len(Q) - 1} | switch)
     for a, b in pairwise(cuts):
         out.append(Piece(Q[a:b + 1].copy(), None if S is None else S[a:b + 1].copy(), np.arange(a, b + 1),

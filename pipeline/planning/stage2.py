@@ -60,6 +60,7 @@ from .spheres import RobotSpheres
 
 log = logging.getLogger(__name__)
 LEAD_IN_SAMPLES = 16  # configurations checked along the move from q_start to the standoff
+LEAD_IN_NODES = 20  # configurations of the planned lead-in (ends included)
 
 
 @dataclass
@@ -79,6 +80,9 @@ class TrajectoryProblem:
     field_gripper: PointCloudField | None = None  # the gripper's spheres' scene (default: field)
     lambda_collision: float | None = None  # overrides cfg (escalation)
     collision_margin: float | None = None  # overrides cfg (escalation)
+    goal_weight: np.ndarray | None = None  # (N,) per-node factor on λ (0: no pose target; default 1)
+    anchors: tuple[np.ndarray, np.ndarray] | None = None  # (node indices (A,), joints (A, n)) held there
+    anchor_weight: float = 1e6  # [cost] / [rad²] of the anchors' joint-space residual
 
     def __post_init__(self):
         self.f_ref = self.goal.features(self.T_target)
@@ -105,17 +109,26 @@ class TrajectoryProblem:
         T = G[:, -1] @ self.kin.M
         lam = cfg.lambda_goal
         terms = {}
+        lam = lam if self.goal_weight is None else lam * self.goal_weight[:, None]
         if jac:
             p = T[:, None, :3, 3]
             Jv = np.swapaxes(cross3(W, p - O), 1, 2)
             J = np.concatenate([Jv, np.swapaxes(W, 1, 2)], axis=1)
             r, Jr = self.goal.residual_jac(T, J, self.f_ref)
             JrT = np.swapaxes(Jr, 1, 2)
-            H = lam * (JrT @ Jr)
+            lam3 = lam if np.ndim(lam) == 0 else lam[:, :, None]
+            H = lam3 * (JrT @ Jr)
             g = lam * (JrT @ r[:, :, None])[:, :, 0]
         else:
             r = self.goal.features(T) - self.f_ref
-        terms["goal"] = lam * float(np.sum(r * r))
+        terms["goal"] = float(np.sum(lam * r * r))
+        if self.anchors is not None:  # joint-space residuals sqrt(w)·(q_b − a_b)
+            ab, aq = self.anchors
+            e = Q[ab] - aq
+            terms["anchor"] = self.anchor_weight * float(np.sum(e * e))
+            if jac:
+                g[ab] += self.anchor_weight * e
+                H[ab] += self.anchor_weight * np.eye(self.n)[None]
         # velocity cost and velocity-bound penalty (both per segment and joint)
         D = np.diff(Q, axis=0)
         a = cfg.lambda_velocity / self.dt[:, None] ** 2 * np.ones_like(D)
@@ -570,11 +583,13 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
         status = PlanStatus.SUCCESS
     stats = SolverStats(iterations=iters, seconds=seconds, cost=float(cost), converged=converged,
                         message=f"warm start {t_warm * 1e3:.1f} ms", cost_terms=terms)
-    lead_scene, lead_self = prob.clearances(np.linspace(np.asarray(q_start, dtype=np.float64), Q[0], LEAD_IN_SAMPLES))
+    Q_lead, lead_scene, lead_self, lead_start = solve_lead_in(kin, goal, q_start, Q[0], prob.lower, prob.upper, prob.vlim,
+                                                  cfg, spheres, field)
     result = Stage2Result(status=status, q=Q, qd=qd, dt=dt, T_target=T_target, trans_err=et,
                           rot_err=er, max_vel_ratio=vel_ratio, min_clearance=scene,
                           min_self_distance=selfd, stats=stats, lead_in_clearance=lead_scene,
-                          lead_in_self_distance=lead_self)
+                          lead_in_self_distance=lead_self, q_lead_in=Q_lead,
+                          lead_in_start_clearance=lead_start)
     if raise_on_failure and status in (PlanStatus.UNREACHABLE, PlanStatus.COLLISION):
         nodes = unreached if status == PlanStatus.UNREACHABLE else np.array([], dtype=int)
         ref = _node_to_ref(nodes, ref_indices)
@@ -596,3 +611,55 @@ def _node_to_ref(nodes: np.ndarray, ref_indices) -> list[int]:
 def _fmt(ix: list[int], k: int = 20) -> str:
     s = ", ".join(map(str, ix[:k]))
     return s + (f", ... ({len(ix)} in all)" if len(ix) > k else f" ({len(ix)} in all)")
+
+
+def solve_lead_in(kin: ArmKinematics, goal: GoalModel, q_from: np.ndarray, q_to: np.ndarray, lower, upper,
+                  vlim, cfg: Stage2Config | None = None, spheres: RobotSpheres | None = None,
+                  field: PointCloudField | None = None, nodes: int = LEAD_IN_NODES
+                  ) -> tuple[np.ndarray, float, float, float]:
+    """The lead-in: a joint path from the arm's joints ``q_from`` to the standoff ``q_to`` (ours;
+    the paper leaves this move to MoveIt). ``nodes`` configurations, the ends held (anchors), no
+    pose targets in between (λ weight 0): the same Levenberg–Marquardt problem as Stage II with
+    the velocity term λ2 Σ‖q̇_i‖² (which alone gives the straight joint-space line, the
+    start) and the collision hinge against the scene and the robot itself, λ1 escalated as in
+    Stage II while anything penetrates. Returns (Q (nodes, n), scene clearance, self distance,
+    the start's own clearance), the clearances checked along the path (the straight line:
+    LEAD_IN_SAMPLES configurations; when that collides, the optimised path with 8 samples a
+    segment). The start may already be within the spheres' margin of the scene (an arm resting
+    just above the table after the drive: the spheres are conservative); a lead-in is then
+    acceptable when it gets no deeper than where it starts (the plan's checks)."""
+    cfg = cfg or Stage2Config()
+    q_from, q_to = (np.asarray(q, dtype=np.float64) for q in (q_from, q_to))
+    Q = np.linspace(q_from, q_to, nodes)
+    line = np.linspace(q_from, q_to, LEAD_IN_SAMPLES)
+    if spheres is None:
+        return Q, float("inf"), float("inf"), float("inf")
+    # segment time: slow enough that the velocity bound never binds (TOPP-RA times it later)
+    span = np.max(np.abs(q_to - q_from) / np.asarray(vlim, dtype=np.float64))
+    dt = np.full(nodes - 1, max(4.0 * span / (nodes - 1), cfg.dt))
+    T_fk = kin.fk(Q)
+    prob = TrajectoryProblem(kin=kin, goal=goal, T_target=T_fk, dt=dt, lower=np.asarray(lower),
+                             upper=np.asarray(upper), vlim=np.asarray(vlim), cfg=cfg, spheres=spheres,
+                             field=field, goal_weight=np.zeros(nodes),
+                             anchors=(np.array([0, nodes - 1]), np.stack([q_from, q_to])))
+    start = min(prob.clearances(q_from[None]))
+    scene, selfd = prob.clearances(line)
+    if min(scene, selfd) >= min(start, 0.0):
+        return Q, scene, selfd, start
+    for factor in (1.0, *cfg.collision_escalation):
+        prob.lambda_collision = cfg.lambda_collision * factor * 1e2
+        prob._cache = None
+        Q, _, _, _, _ = solve_lm(prob, Q, cfg.max_iterations)
+        Q[0], Q[-1] = q_from, q_to
+        dense = _densify(Q, LEAD_IN_SAMPLES // 2)
+        scene, selfd = prob.clearances(dense)
+        if min(scene, selfd) >= min(start, 0.0):
+            break
+    return Q, scene, selfd, start
+
+
+def _densify(Q: np.ndarray, per_segment: int) -> np.ndarray:
+    """Q with ``per_segment`` - 1 linear samples inserted in each segment (the checked path)."""
+    w = np.linspace(0.0, 1.0, per_segment, endpoint=False)
+    out = (Q[:-1, None, :] * (1.0 - w)[None, :, None] + Q[1:, None, :] * w[None, :, None]).reshape(-1, Q.shape[1])
+    return np.vstack([out, Q[-1:]])
