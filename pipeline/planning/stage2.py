@@ -646,16 +646,32 @@ def solve_lead_in(kin: ArmKinematics, goal: GoalModel, q_from: np.ndarray, q_to:
     scene, selfd = prob.clearances(line)
     if min(scene, selfd) >= min(start, 0.0):
         return Q, scene, selfd, start
-    for factor in (1.0, *cfg.collision_escalation):
-        prob.lambda_collision = cfg.lambda_collision * factor * 1e2
-        prob._cache = None
-        Q, _, _, _, _ = solve_lm(prob, Q, cfg.max_iterations)
-        Q[0], Q[-1] = q_from, q_to
-        dense = _densify(Q, LEAD_IN_SAMPLES // 2)
-        scene, selfd = prob.clearances(dense)
-        if min(scene, selfd) >= min(start, 0.0):
-            break
-    return Q, scene, selfd, start
+    best = None
+    for Q0 in _lead_in_starts(q_from, q_to, nodes, np.asarray(lower, dtype=np.float64)):
+        Q = Q0
+        for factor in (1.0, *cfg.collision_escalation):
+            prob.lambda_collision = cfg.lambda_collision * factor * 1e2
+            prob.mu_v = 1e3
+            Q, _, _, _, _ = solve_lm(prob, Q, cfg.max_iterations)
+            Q[0], Q[-1] = q_from, q_to
+            scene, selfd = prob.clearances(_densify(Q, LEAD_IN_SAMPLES // 2))
+            if best is None or min(scene, selfd) > min(best[1], best[2]):
+                best = (Q.copy(), scene, selfd)
+            if min(scene, selfd) >= min(start, 0.0):
+                return Q, scene, selfd, start
+    return best[0], best[1], best[2], start
+
+
+def _lead_in_starts(q_from: np.ndarray, q_to: np.ndarray, nodes: int, lower: np.ndarray):
+    """Initial lead-in paths, tried in turn: the straight joint-space line, then two through a
+    point halfway with the shoulder raised by 0.4 and 0.8 rad (Fetch's shoulder_lift is joint 1,
+    negative up: over the table rather than through it; ours)."""
+    yield np.linspace(q_from, q_to, nodes)
+    half = nodes // 2
+    for lift in (0.4, 0.8):
+        via = 0.5 * (q_from + q_to)
+        via[1] = max(min(q_from[1], q_to[1]) - lift, lower[1])
+        yield np.vstack([np.linspace(q_from, via, half + 1)[:-1], np.linspace(via, q_to, nodes - half)])
 
 
 def _densify(Q: np.ndarray, per_segment: int) -> np.ndarray:
