@@ -55,7 +55,7 @@ class FakeRobot:
 
 def _plan(n=8):
     q0 = np.array([MODEL.neutral_config().get(j, 0.0) for j in ARM])
-    Q = q0 + np.linspace(0, 0.3, n)[:, None] * np.array([1, -0.5, 0.3, 0.2, 0.1, 0.4, -0.2])
+    Q = q0 + np.linspace(0, 0.3, n)[:, None] * np.array([-1, -0.5, 0.3, 0.2, 0.1, 0.4, -0.2])  # within the limits
     Q[3] = Q[2]  # a held demo pose: its path parameter still moves on
     dt = np.full(n - 1, 0.1)
     closed = [False, True, True, True, True, False, False, False]

@@ -94,7 +94,11 @@ def time_parameterize(q_waypoints, velocity_limit, cfg: TimingConfig | None = No
             # sampled acceleration is checked and shrunk like any other)
             log.debug("cubic path overshoots a position limit; retiming on a PCHIP path")
             inst, t, q, qd, qdd, attempt = _toppra(_PchipPath(s_k, Q_k), grid, vmax, amax, cfg)
-            q = _clip_overshoot(q, position_limits, cfg.position_overshoot)
+            try:
+                q = _clip_overshoot(q, position_limits, cfg.position_overshoot)
+            except NoSolutionFound as exc:  # PCHIP stays within the waypoints: they are outside
+                raise NoSolutionFound(f"waypoints outside the joint limits: {exc}", status="POSITION_LIMIT",
+                                      details=exc.details) from None
     # time of each waypoint: the constant-acceleration parametrizer's own time grid,
     # dt_i = 2 (s_{i+1} - s_i) / (ṡ_i + ṡ_{i+1}), inverted at the waypoints' path parameters
     data = inst.problem_data
