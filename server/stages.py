@@ -421,8 +421,10 @@ def _request(T_be, points, q_start, torso: float, gi: int, ri: int, frames=None)
 
 
 def run_plan_base(ctx: JobContext) -> dict:
-    """Reference from the approved ΔT of each object, then Stage I (base) + Stage II + TOPP-RA."""
-    from pipeline.planning import plan
+    """Reference from the approved ΔT of each object, then Stage I (base) + Stage II + TOPP-RA;
+    when no base pose reaches the reference at the robot's torso height, other heights are tried
+    (:func:`pipeline.planning.plan_base`) and the result's ``torso`` is the one to drive with."""
+    from pipeline.planning import plan_base
 
     inp = ctx.inputs
     exdir = ctx.execution_dir()
@@ -434,10 +436,11 @@ def run_plan_base(ctx: JobContext) -> dict:
     req = _request(T_be, ref["points_b"], q_start, torso, ref["grasp_index"], ref["release_index"],
                    ref["demo_index"])
     t0 = time.perf_counter()
-    res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=False)
+    res = plan_base(req, method=ctx.params.get("method", "hrt1"))
     data = _write_plan(exdir / "plan_stage1.json", res)
     ctx.progress(1.0, "base optimized")
-    return {"base": data["base"], "plan": "plan_stage1.json", "seconds": time.perf_counter() - t0,
+    return {"base": data["base"], "torso": float(res.torso_lift), "torso_changed": bool(abs(res.torso_lift - torso) > 1e-3),
+            "plan": "plan_stage1.json", "seconds": time.perf_counter() - t0,
             "waypoints": len(T_be), "metrics": data["metrics"], "solver": data["solver"],
             "points": len(ref["points_b"]), "warnings": ref["warnings"]}
 

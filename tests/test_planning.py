@@ -367,3 +367,20 @@ def test_lead_in_may_not_go_deeper_than_it_starts(start, path, ok):
 
     assert lead_in_ok({"lead_in_clearance_m": path, "lead_in_self_distance_m": None,
                        "lead_in_start_clearance_m": start}) is ok
+
+
+def test_plan_base_falls_back_on_another_torso_height():
+    from pipeline.planning import plan_base
+
+    T = hand_like_reference(20)
+    T[:, 2, 3] += 0.5  # 1.25-1.4 m up: out of reach with the torso down
+    req = PlanRequest.build(T, torso_lift=0.0)
+    with pytest.raises(NoSolutionFound) as ei:
+        plan(req, "hrt1", fixed_base=False)
+    assert ei.value.status == "unreachable"
+    res = plan_base(req)
+    assert res.torso_lift > 0.05 and res.stage2.status.value == "success"
+    with pytest.raises(NoSolutionFound, match="torso heights tried"):
+        T_far = T.copy()
+        T_far[:, 2, 3] += 1.5  # 3 m up: nothing reaches it
+        plan_base(PlanRequest.build(T_far, torso_lift=0.0))

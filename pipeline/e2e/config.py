@@ -50,7 +50,7 @@ class E2EConfig:
     grasp_dwell: float = 1.0  # [s] the arm rests while the gripper closes / opens
     path_tol: float = 0.05  # [m] the carried object's path vs the ideal one ("did what the demo did")
     lift_min: float = 0.01  # [m] grasp success: the object rises this much with the gripper
-    base_retries: int = 1  # ours: times the closed loop may place the base again when the second look's
+    base_retries: int = 2  # ours: times the closed loop may place the base again when the second look's
     #                        reference is out of reach from where the base stopped, or reached only by
     #                        giving way by more than:
     replace_max_trans: float = 0.01  # [m] ours: the plan's largest position deviation from its reference

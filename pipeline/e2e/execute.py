@@ -31,8 +31,13 @@ class SimClock:
     def __init__(self, sim, rate: float):
         self.sim, self.dt, self.t = sim, 1.0 / float(rate), 0.0
         self.log: Log | None = None
+        self.plans = 0  # plans sent: their ids count up (the robot refuses an out-of-order one)
         sim.on_heartbeat(SESSION, 0.0, 0.0)
         sim.step(0.0)
+
+    def next_id(self, prefix: str = SESSION) -> str:
+        self.plans += 1
+        return f"{prefix}-{self.plans}"
 
     def tick(self) -> None:
         self.t += self.dt
@@ -157,7 +162,7 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
         t0 = clock.t
         if piece.moves:
             timed = _piece(piece.q, vlim, timing, piece.s, (sim.model.arm_lower, sim.model.arm_upper))
-            plan = TrajectoryPlan.from_timed(f"{plan_prefix}-{seq}", timed, arm)
+            plan = TrajectoryPlan.from_timed(clock.next_id(plan_prefix), timed, arm)
             sim.on_trajectory(plan, clock.t)
             refused = [e for e in sim.drain_events() if e.state in ("refused", "duplicate")]
             if refused:
@@ -180,3 +185,29 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
             sim.on_gripper(0.0 if piece.gripper_after else open_gap, clock.t)
             clock.run(dwell)
     return ExecResult(True, "", wp_times, clock.t - t_start)
+
+
+def move_torso(clock: SimClock, torso: float) -> bool:
+    """Raise or lower the torso to ``torso`` [m] with the arm held (a cosine profile at <= 0.07
+    m/s, as the console moves it); False when the robot refuses or does not get there."""
+    from robot_bridge.plan import TrajectoryPlan
+
+    sim = clock.sim
+    arm = list(sim.model.arm_joints)
+    names = arm + [sim.model.torso_joint]
+    q_arm = sim.q[[sim._col[n] for n in arm]].copy()
+    t0 = float(sim.q[sim._col[sim.model.torso_joint]])
+    d = float(torso) - t0
+    if abs(d) < 0.005:
+        return True
+    dur = max(1.0, 0.5 * np.pi * abs(d) / 0.07)
+    t = np.linspace(0.0, dur, 40)
+    s = 0.5 * (1.0 - np.cos(np.pi * t / dur))
+    sd = 0.5 * np.pi / dur * np.sin(np.pi * t / dur)
+    q = np.column_stack([np.tile(q_arm, (len(t), 1)), t0 + s * d])
+    qd = np.column_stack([np.zeros((len(t), len(arm))), sd * d])
+    sim.on_trajectory(TrajectoryPlan.from_arrays(clock.next_id(), names, t, q, qd), clock.t)
+    if any(e.state in ("refused", "duplicate") for e in sim.drain_events()):
+        return False
+    done = clock.run(dur + 5.0, until=lambda: sim.active is None)
+    return bool(done and abs(float(sim.q[sim._col[sim.model.torso_joint]]) - torso) < 0.005)

@@ -42,7 +42,7 @@ from ..align import AlignConfig, transfer_live
 from ..errors import HRT1Error
 from ..geometry import invert
 from .config import E2EConfig
-from .execute import Log, SimClock, drive_base, execute_plan
+from .execute import Log, SimClock, drive_base, execute_plan, move_torso
 from .perception import DemoFrames, Look, look
 from .prepare import PreparedDemo
 from .score import score_trial, tracking
@@ -104,6 +104,16 @@ def _checks(res, collision: bool = True) -> tuple[bool, str]:
     return True, ""
 
 
+def _set_torso(clock: SimClock, p1, torso: float, row: dict) -> float:
+    """The torso to Stage I's height (:func:`pipeline.planning.plan_base` may choose another)."""
+    if abs(p1.torso_lift - torso) < 0.005:
+        return torso
+    if not move_torso(clock, p1.torso_lift):
+        raise TrialStop("failed", "torso", f"the torso did not reach {p1.torso_lift:.3f} m")
+    row.setdefault("torso_moves", []).append([round(torso, 4), round(float(p1.torso_lift), 4)])
+    return float(p1.torso_lift)
+
+
 def _poor_plan(p, cfg: E2EConfig) -> str:
     """Why the Stage II plan ``p`` only reaches its reference by giving way ("" when it does not)."""
     m = p.metrics
@@ -115,7 +125,7 @@ def _poor_plan(p, cfg: E2EConfig) -> str:
 def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method: str, cfg: E2EConfig,
               workdir: Path) -> dict:
     from ..errors import NoSolutionFound
-    from ..planning import plan
+    from ..planning import plan, plan_base
 
     row: dict = {"task": prep.task, "placement": placement.seed, "method": method, "status": "ok", "stage": "",
                  "reason": "", "grasp_success": False, "task_completion": False, "seconds": {}}
@@ -151,7 +161,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         stage = "plan_base"
         req, robot = _request(T_be, lk.points_b, sim.q[arm_cols].copy(), torso, gi, ri, frames)
         try:
-            p1 = plan(req, method="hrt1", fixed_base=False)
+            p1 = plan_base(req, method="hrt1")
         except NoSolutionFound as exc:
             raise TrialStop("failed", stage, str(exc)) from None
         sec["stage1"] = float(p1.seconds.get("stage1", 0.0))
@@ -163,6 +173,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
                         "odom_error_rad": dr.odom_error_rad}
         if not dr.reached:
             raise TrialStop("failed", stage, f"the base did not reach its goal in {cfg.drive_timeout:.0f} s")
+        torso = _set_torso(clock, p1, torso, row)
         if method == "hrt1":
             stage = "look_again"
             lk2 = _look(prep, demo, sim, workdir / "look1", cfg, placement.seed * 10 + 2, stage, chain_from=lk)
@@ -198,7 +209,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             stage = "plan_base_again"
             req, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
             try:
-                p1 = plan(req, method="hrt1", fixed_base=False)
+                p1 = plan_base(req, method="hrt1")
             except NoSolutionFound as exc:
                 if p2 is not None:  # keep the plan we have: it is valid, if not as close
                     stage = "plan_joints"
@@ -209,6 +220,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             dr = drive_base(clock, tuple(p1.base), cfg.drive_timeout)
             if not dr.reached:
                 raise TrialStop("failed", stage, f"the base did not reach its goal in {cfg.drive_timeout:.0f} s")
+            torso = _set_torso(clock, p1, torso, row)
             row.setdefault("drive_again", []).append({"seconds": dr.seconds, "odom_error_m": dr.odom_error_m,
                                                       "moved_m": float(np.linalg.norm(
                                                           (invert(T_wb_then) @ sim.T_wb())[:2, 3]))})

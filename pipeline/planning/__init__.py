@@ -17,7 +17,7 @@ from .config import (
                      TimingConfig,
 )
 from .metrics import TrackingMetrics, tracking_metrics
-from .planner import METHODS, plan, planning_robot
+from .planner import METHODS, TORSO_CANDIDATES, plan, plan_base, planning_robot
 from .reference import PlanRequest
 from .refine import RefineResult, refine_reference
 from .result import Plan, PlanStatus, SolverStats, Stage1Result, Stage2Result
@@ -25,6 +25,7 @@ from .timing import TimedTrajectory, time_parameterize
 
 __all__ = [
                      "METHODS",
+                     "TORSO_CANDIDATES",
                      "GripperPointsConfig",
                      "Plan",
                      "PlanConfig",
@@ -41,6 +42,7 @@ __all__ = [
                      "TimingConfig",
                      "TrackingMetrics",
                      "plan",
+                     "plan_base",
                      "planning_robot",
                      "refine_reference",
                      "time_parameterize",

@@ -221,3 +221,37 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
                 gripper_closed=gripper_states(kept, request.grasp_index, request.release_index),
                 torso_lift=request.torso_lift, timed=timed, stage1=stage1, stage2=s2,
                 metrics=metrics, seconds=seconds)
+
+
+#: torso heights [m] Stage I may fall back on (Fetch's torso_lift_joint: 0 .. 0.386 m)
+TORSO_CANDIDATES: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.38)
+
+
+def plan_base(request: PlanRequest, method: str = "hrt1", config: PlanConfig | None = None,
+              torso_candidates: tuple[float, ...] = TORSO_CANDIDATES) -> Plan:
+    """Stage I + II with the base free (:func:`plan`), and the torso too when needed (ours; the
+    paper keeps the torso where it is): when no base pose reaches every waypoint at the
+    request's torso height, the other heights are tried, nearest first, and the plan says which
+    one it used (``Plan.torso_lift``: raise or lower the torso to it before Stage II). A reference
+    held high with a top-down grasp can need a lower torso (the arm bends down from the shoulder)."""
+    import dataclasses
+
+    try:
+        return plan(request, method=method, fixed_base=False, config=config)
+    except NoSolutionFound as exc:
+        if exc.status != PlanStatus.UNREACHABLE.value:
+            raise
+        first = exc
+    tried = [round(float(request.torso_lift), 3)]
+    for torso in sorted(torso_candidates, key=lambda t: abs(t - request.torso_lift)):
+        if abs(torso - request.torso_lift) < 0.02:
+            continue
+        tried.append(torso)
+        try:
+            return plan(dataclasses.replace(request, torso_lift=float(torso)), method=method, fixed_base=False,
+                        config=config)
+        except NoSolutionFound as exc:
+            if exc.status != PlanStatus.UNREACHABLE.value:
+                raise
+    raise NoSolutionFound(f"{first} (torso heights tried: {', '.join(f'{t:.2f}' for t in tried)} m)",
+                          status=first.status, details=first.details)
