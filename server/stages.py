@@ -385,6 +385,13 @@ def build_reference(ctx: JobContext, live_key: str, out_name: str) -> dict:
         raise InputError("the transfer has fewer than 2 usable gripper poses; rerun transfer")
     points = live_points_b(ctx.demo_path(live_key), exclude=(primary,)) if ctx.params.get("collision", True) \
         else np.zeros((0, 3))
+    # the secondary object's points: the fingers may pass close to them at the release (planner)
+    target = np.zeros((0, 3))
+    if len(points) and secondary:
+        try:
+            target = object_points_b(ctx.demo_path(live_key), secondary)
+        except InputError:
+            pass
     gi = traj.grasp_index if int(tr["grasp_frame"]) >= 0 else None
     ri = traj.release_index
     warnings = []
@@ -401,14 +408,14 @@ def build_reference(ctx: JobContext, live_key: str, out_name: str) -> dict:
 
         fit = torso_from_camera(live.T_bc(0))
         torso = float(fit[0]) if fit[3] < 2e-3 and fit[4] < 1e-2 else 0.0
-    write_npz_atomic(ctx.execution_dir() / out_name, T_be=T_be, demo_index=idx, points_b=points,
+    write_npz_atomic(ctx.execution_dir() / out_name, T_be=T_be, demo_index=idx, points_b=points, target_b=target,
                      torso_lift=np.float64(torso), grasp_index=np.int64(-1 if gi is None else gi),
                      release_index=np.int64(-1 if ri is None else ri), blend_weight=traj.weights)
-    return {"T_be": T_be, "demo_index": idx, "points_b": points, "torso_lift": torso,
+    return {"T_be": T_be, "demo_index": idx, "points_b": points, "target_b": target, "torso_lift": torso,
             "grasp_index": -1 if gi is None else gi, "release_index": -1 if ri is None else ri, "warnings": warnings}
 
 
-def _request(T_be, points, q_start, torso: float, gi: int, ri: int, frames=None):
+def _request(T_be, points, q_start, torso: float, gi: int, ri: int, frames=None, target=None):
     """The planner's request; ``frames`` the demo frame of each reference row (a reference from
     the grasp on skips the frames whose transfer failed: Stage II's Δt follows the frame time)."""
     from pipeline.planning import PlanRequest, planning_robot
@@ -417,7 +424,8 @@ def _request(T_be, points, q_start, torso: float, gi: int, ri: int, frames=None)
     return PlanRequest.build(T_be, points_b=points if points is not None and len(points) else None,
                              q_start=q_start, torso_lift=torso, grasp_index=None if gi < 0 else gi,
                              release_index=None if ri < 0 else ri, lower=robot.lower, upper=robot.upper,
-                             frames=None if frames is None else np.asarray(frames, np.int64))
+                             frames=None if frames is None else np.asarray(frames, np.int64),
+                             target_b=target if target is not None and len(target) else None)
 
 
 def run_plan_base(ctx: JobContext) -> dict:
@@ -434,7 +442,7 @@ def run_plan_base(ctx: JobContext) -> dict:
     q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
     ctx.progress(0.2, f"Stage I: base pose with {len(T_be)} waypoints")
     req = _request(T_be, ref["points_b"], q_start, torso, ref["grasp_index"], ref["release_index"],
-                   ref["demo_index"])
+                   ref["demo_index"], ref.get("target_b"))
     t0 = time.perf_counter()
     res = plan_base(req, method=ctx.params.get("method", "hrt1"))
     data = _write_plan(exdir / "plan_stage1.json", res)
@@ -462,7 +470,7 @@ def run_plan_joints(ctx: JobContext) -> dict:
     if closed:
         ctx.progress(0.05, f"building the reference from the second look ({inp.get('live')})")
         ref = build_reference(ctx, "live", "reference_look2.npz")
-        T_be, P = ref["T_be"], ref["points_b"]
+        T_be, P, Tg = ref["T_be"], ref["points_b"], ref.get("target_b")
         gi, ri = ref["grasp_index"], ref["release_index"]
         warnings = ref["warnings"]
     else:
@@ -474,11 +482,13 @@ def run_plan_joints(ctx: JobContext) -> dict:
         T_be = T_nb[None] @ ref["T_be"]
         P = ref["points_b"]
         P = P @ T_nb[:3, :3].T + T_nb[:3, 3] if len(P) else P
+        Tg = ref.get("target_b")
+        Tg = Tg @ T_nb[:3, :3].T + T_nb[:3, 3] if Tg is not None and len(Tg) else None
         gi, ri = int(ref["grasp_index"]), int(ref["release_index"])
         warnings = []
     torso = float(inp.get("torso", float(ref["torso_lift"])))
     q_start = np.asarray(inp["q_start"], float) if inp.get("q_start") is not None else None
-    req = _request(T_be, P, q_start, torso, gi, ri, ref.get("demo_index"))
+    req = _request(T_be, P, q_start, torso, gi, ri, ref.get("demo_index"), Tg)
     ctx.progress(0.2, f"Stage II: joint trajectory over {len(T_be)} waypoints ({'closed' if closed else 'open'} loop)")
     t0 = time.perf_counter()
     res = plan(req, method=ctx.params.get("method", "hrt1"), fixed_base=True)

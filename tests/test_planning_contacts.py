@@ -161,3 +161,22 @@ def test_stage1_base_may_stand_under_a_table_top():
     assert np.all(d - robot.spheres.body_r >= 0.0)
     assert p.stage2.min_clearance >= 0.0
     assert p.metrics.e_trans <= 2e-3 and p.metrics.e_rot <= 0.02
+
+
+def test_secondary_object_points_near_the_release_are_allowed_for_the_gripper_at_any_height():
+    from pipeline.planning import PlanConfig
+    from pipeline.planning.planner import build_fields
+
+    T_rel = np.eye(4)
+    T_rel[:3, 3] = [0.6, 0.0, 0.8]
+    post = np.array([[0.6, 0.0, 0.84], [0.6, 0.0, 0.86]])  # 4-6 cm above the release: a ring's post
+    shelf = np.array([[0.6, 0.0, 0.88]])  # above it too, but not the secondary object
+    far = np.array([[0.9, 0.0, 0.84]])  # the secondary object, 30 cm away
+    P = np.vstack([post, shelf, far])
+    cfg = PlanConfig()
+    field, fg = build_fields(P, None, T_rel, cfg, target_x=np.vstack([post, far]))
+    assert fg is not None and len(fg.points) == len(field.points) - 2
+    kept = {tuple(np.round(p, 3)) for p in fg.points}
+    assert tuple(shelf[0]) in kept and tuple(far[0]) in kept
+    field, fg = build_fields(P, None, T_rel, cfg)  # without the secondary object's points: only below
+    assert fg is None

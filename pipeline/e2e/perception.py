@@ -31,6 +31,7 @@ class Look:
     errors: dict[str, str]  # object -> why its alignment failed
     points_b: np.ndarray  # (P, 3) obstacles in base_link
     seconds: dict[str, float]
+    target_b: np.ndarray | None = None  # (Q, 3) the secondary object's points among them
 
     @property
     def flagged(self) -> list[str]:
@@ -89,7 +90,9 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
     seconds["align"] = time.perf_counter() - t0
     m = live.mask(names[0], 0)
     points = scene_points_b(live.depth_m(0), live.K, T_bc, m)
-    return Look(Path(folder), T_bc, poses, errors, points, seconds)
+    target = (scene_points_b(live.depth_m(0), live.K, T_bc, ~live.mask(names[1], 0).astype(bool))
+              if len(names) > 1 else None)
+    return Look(Path(folder), T_bc, poses, errors, points, seconds, target)
 
 
 def _chain(est: FeatureEstimator, before: Look, name: str, live, lidx, config: AlignConfig) -> RelativePose | None:

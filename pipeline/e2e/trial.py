@@ -76,13 +76,13 @@ def hrt1_reference(prep: PreparedDemo, lk: Look):
     return traj.T_be, traj.grasp_index, traj.release_index, np.asarray(traj.frames)
 
 
-def _request(T_be, points, q_start, torso, gi, ri, frames):
+def _request(T_be, points, q_start, torso, gi, ri, frames, target=None):
     from ..planning import PlanRequest, planning_robot
 
     robot = planning_robot(round(torso, 6))
     return PlanRequest.build(T_be, points_b=points if points is not None and len(points) else None,
                              q_start=q_start, torso_lift=torso, grasp_index=gi, release_index=ri,
-                             lower=robot.lower, upper=robot.upper, frames=frames), robot
+                             lower=robot.lower, upper=robot.upper, frames=frames, target_b=target), robot
 
 
 def _checks(res, collision: bool = True) -> tuple[bool, str]:
@@ -159,7 +159,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         else:
             T_be, gi, ri, frames = hrt1_reference(prep, lk)
         stage = "plan_base"
-        req, robot = _request(T_be, lk.points_b, sim.q[arm_cols].copy(), torso, gi, ri, frames)
+        req, robot = _request(T_be, lk.points_b, sim.q[arm_cols].copy(), torso, gi, ri, frames, lk.target_b)
         try:
             p1 = plan_base(req, method="hrt1")
         except NoSolutionFound as exc:
@@ -180,17 +180,18 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             sec["segment2"], sec["align2"] = lk2.seconds["segment"], lk2.seconds["align"]
             row["chained"] = [n for n, p in lk2.poses.items() if p.stats.get("chained")]
             T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
-            points2 = lk2.points_b
+            points2, target2 = lk2.points_b, lk2.target_b
             T_w_frame = sim.T_wb()  # the frame the reference was perceived in, truly
             row["base_retries"] = 0
         else:
             T_nb = dr.T_new_old
             T_be2 = T_nb[None] @ T_be
             points2 = lk.points_b @ T_nb[:3, :3].T + T_nb[:3, 3] if len(lk.points_b) else lk.points_b
+            target2 = None if lk.target_b is None else lk.target_b @ T_nb[:3, :3].T + T_nb[:3, 3]
             T_w_frame = placement.T_wb @ invert(T_nb)  # the first look's base, as the robot believes it moved
         stage = "plan_joints"
         while True:
-            req2, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
+            req2, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames, target2)
             retry = method == "hrt1" and row["base_retries"] < cfg.base_retries
             try:
                 p2 = plan(req2, method="ik" if method == "ditto" else "hrt1", fixed_base=True)
@@ -207,7 +208,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             row["base_retries"] += 1
             row.setdefault("replaced_because", []).append(why)
             stage = "plan_base_again"
-            req, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames)
+            req, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames, target2)
             try:
                 p1 = plan_base(req, method="hrt1")
             except NoSolutionFound as exc:
@@ -230,7 +231,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             sec["align2"] += lk2.seconds["align"]
             sec["stage1"] += float(p1.seconds.get("stage1", 0.0))
             T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
-            points2 = lk2.points_b
+            points2, target2 = lk2.points_b, lk2.target_b
             T_w_frame = sim.T_wb()
             stage = "plan_joints"
         sec["stage2"] = float(p2.seconds.get("stage2", 0.0))

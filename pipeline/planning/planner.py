@@ -115,15 +115,26 @@ def build_field(points_x, T_grasp_x, cfg: PlanConfig) -> PointCloudField | None:
                                  ignore_radius=cfg.stage2.grasp_ignore_radius, voxel=0.01)
 
 
-def build_fields(points_x, T_grasp_x, T_release_x, cfg: PlanConfig):
+def build_fields(points_x, T_grasp_x, T_release_x, cfg: PlanConfig, target_x=None):
     """(field, field_gripper): the scene for the robot (:func:`build_field`) and for the
     gripper's own spheres, which also leaves out the support at the release
-    (:func:`.collision_field.support_region`); field_gripper is None when that removes nothing."""
+    (:func:`.collision_field.support_region`) and, when the secondary object's points
+    ``target_x`` are known, every one of them within the same radius of the release, above it
+    too (ours: a ring's post or a toaster's slot walls, which the fingers holding the object
+    pass close to at the release, as the demonstrator's did); field_gripper is None when that
+    removes nothing."""
     field = build_field(points_x, T_grasp_x, cfg)
     r = cfg.stage2.release_ignore_radius
     if field is None or field.empty or T_release_x is None or r <= 0:
         return field, None
-    drop = support_region(field.points, T_release_x[:3, 3], r)
+    c = T_release_x[:3, 3]
+    drop = support_region(field.points, c, r)
+    if target_x is not None and len(target_x):
+        from scipy.spatial import cKDTree
+
+        near_c = np.linalg.norm(field.points - c, axis=1) <= r
+        d, _ = cKDTree(np.asarray(target_x, dtype=np.float64)).query(field.points, distance_upper_bound=0.015)
+        drop |= near_c & np.isfinite(d)
     return field, (field.without(drop) if drop.any() else None)
 
 
@@ -180,7 +191,8 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
         grasp_row = T_xe[int(np.flatnonzero(ref.kept_indices == request.grasp_index)[0])]
     if request.release_index is not None:
         release_row = T_xe[int(np.flatnonzero(ref.kept_indices == request.release_index)[0])]
-    field, field_gripper = build_fields(points_x, grasp_row, release_row, config)
+    target_x = None if request.target_b is None else request.target_b @ T_xb[:3, :3].T + T_xb[:3, 3]
+    field, field_gripper = build_fields(points_x, grasp_row, release_row, config, target_x)
 
     # Stage II
     kept = ref.kept_indices

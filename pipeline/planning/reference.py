@@ -46,14 +46,18 @@ class PlanRequest:
     grasp_index: int | None = None
     release_index: int | None = None
     frames: np.ndarray | None = None  # (T,) frame number of each row (strictly increasing)
+    target_b: np.ndarray | None = None  # (Q, 3) which of the scene's points are the secondary object's
+    #                                     (the one the held object is put on, into or around)
 
     @classmethod
     def build(cls, T_be, points_b=None, q_start=None, torso_lift=0.0, grasp_index=None,
-              release_index=None, lower=None, upper=None, frames=None) -> PlanRequest:
+              release_index=None, lower=None, upper=None, frames=None, target_b=None) -> PlanRequest:
         """Validate everything, with errors that name the problem.
 
         ``frames`` (T,): the frame number of every row (default: 0..T-1, consecutive frames);
         rows of a sparse reference are ``frames[i+1] - frames[i]`` frame periods apart.
+        ``target_b`` (Q, 3): the secondary object's points (part of the scene; see
+        :func:`pipeline.planning.planner.build_fields`).
         """
         T = np.asarray(T_be, dtype=np.float64) if T_be is not None else None
         if T is None or T.ndim != 3 or T.shape[1:] != (4, 4):
@@ -103,8 +107,13 @@ class PlanRequest:
             if np.any(np.diff(F) <= 0):
                 k = int(np.flatnonzero(np.diff(F) <= 0)[0])
                 raise InputError(f"frames: must increase strictly (row {k + 1}: {F[k + 1]:g} after {F[k]:g})")
+        Tg = None
+        if target_b is not None and len(target_b):
+            Tg = np.asarray(target_b, dtype=np.float64)
+            if Tg.ndim != 2 or Tg.shape[1] != 3 or not np.all(np.isfinite(Tg)):
+                raise InputError(f"target_b: expected finite points (Q, 3), got shape {Tg.shape}")
         return cls(T_be=T, points_b=P, q_start=q, torso_lift=torso, grasp_index=gi, release_index=ri,
-                   frames=F)
+                   frames=F, target_b=Tg)
 
     @classmethod
     def from_npz(cls, path, lower=None, upper=None) -> PlanRequest:
@@ -130,7 +139,7 @@ class PlanRequest:
                 data["T_be"], data.get("points_b"), data.get("q_start"),
                 0.0 if torso is None else torso,
                 _opt_int(data.get("grasp_index")), _opt_int(data.get("release_index")),
-                lower=lower, upper=upper, frames=frames)
+                lower=lower, upper=upper, frames=frames, target_b=data.get("target_b"))
         except InputError as exc:
             raise InputError(f"{path}: {exc}") from exc
 
