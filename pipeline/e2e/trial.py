@@ -277,7 +277,7 @@ def _why_failed(row: dict) -> str:
         return "grasp failed: the object was not lifted with the gripper"
     if not row["released"]:
         return "the object was never released"
-    bad = [f"{k} {c['value']:.3f} > {c['tol']:.3f}" for k, c in row["goal"].get("criteria", {}).items() if not c["ok"]]
+    bad = [f"{k} {c['value']:.4g} > {c['tol']:.4g}" for k, c in row["goal"].get("criteria", {}).items() if not c["ok"]]
     if bad:
         return "goal not met: " + ", ".join(bad)
     if not row["path_ok"]:
