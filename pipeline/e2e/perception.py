@@ -95,6 +95,9 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
     return Look(Path(folder), T_bc, poses, errors, points, seconds, target)
 
 
+CHAIN_RATIO = 0.9  # ours
+
+
 def _chain(est: FeatureEstimator, before: Look, name: str, live, lidx, config: AlignConfig) -> RelativePose | None:
     """ΔT of ``name`` through the earlier look (see :func:`look`); None when that does not work."""
     p0 = before.poses.get(name)
@@ -104,7 +107,11 @@ def _chain(est: FeatureEstimator, before: Look, name: str, live, lidx, config: A
         prev = open_demo(before.folder, check="structure")
         b = load_object_frames(prev, name, select_live_frames(prev, config.live_frames), "live")
         lv = load_object_frames(live, name, lidx, "live")
-        p01 = est.estimate(b.frames, b.masks, lv.frames, lv.masks, b.K)
+        # the two looks see the object from nearly the same side: Lowe's ratio relaxed to
+        # CHAIN_RATIO keeps matches on a repetitive texture (a ring's stripes) that 0.8 rejects
+        # (RANSAC, ICP and the score still judge them)
+        chain_est = FeatureEstimator(dataclasses.replace(config, ratio=max(config.ratio, CHAIN_RATIO)))
+        p01 = chain_est.estimate(b.frames, b.masks, lv.frames, lv.masks, b.K)
     except AlignmentError:
         return None
     score = float(p0.score * p01.score)
