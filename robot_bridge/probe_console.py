@@ -30,6 +30,7 @@ def swing_plan(robot, q0: np.ndarray, seconds: float, amplitude: float = 0.25, n
 
 def main(argv: list[str] | None = None) -> int:
     from .client import ZenohRobot
+    from .errors import RobotNotAnsweringError
     from .session import ZenohConfig
 
     p = argparse.ArgumentParser(prog="python -m robot_bridge.probe_console")
@@ -40,7 +41,16 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     robot = ZenohRobot(a.prefix, ZenohConfig(connect=tuple(a.connect)))
     robot.connect(wait_for_robot=10.0)
-    obs = robot.get_observation()
+    # the robot's status can arrive before its first joint_states (separate keys): wait for both
+    deadline = time.monotonic() + 10.0
+    while True:
+        try:
+            obs = robot.get_observation()
+            break
+        except RobotNotAnsweringError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
     h = robot.send_plan(swing_plan(robot, obs.q_arm, a.seconds))
     state = h.wait_ack(3.0)
     if state not in ("accepted", "executing"):
