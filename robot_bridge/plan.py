@@ -157,6 +157,21 @@ class TrajectoryPlan:
         return q, dq
 
 
+def torso_move(q_arm, torso_from: float, torso_to: float, peak_speed: float = 0.07, points: int = 40):
+    """(t, q, qd) of a torso move with the arm held at ``q_arm``: a cosine speed profile peaking at
+    ``peak_speed`` [m/s] (the joint's limit is 0.1), at least 1 s; q's columns are the arm joints
+    then the torso."""
+    q_arm = np.asarray(q_arm, dtype=np.float64)
+    d = float(torso_to) - float(torso_from)
+    dur = max(1.0, 0.5 * np.pi * abs(d) / peak_speed)
+    t = np.linspace(0.0, dur, points)
+    s = 0.5 * (1.0 - np.cos(np.pi * t / dur))
+    sd = 0.5 * np.pi / dur * np.sin(np.pi * t / dur)
+    q = np.column_stack([np.tile(q_arm, (points, 1)), float(torso_from) + s * d])
+    qd = np.column_stack([np.zeros((points, len(q_arm))), sd * d])
+    return t, q, qd
+
+
 @dataclasses.dataclass(frozen=True)
 class JointLimits:
     """Position bounds and velocity limits per joint name."""

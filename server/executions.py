@@ -595,16 +595,12 @@ class Executions:
         obs = robot.get_observation()
         if abs(obs.torso - torso) < 0.005:
             return
+        from robot_bridge.plan import torso_move
+
         model = robot.model
         names = tuple(model.arm_joints) + (model.torso_joint,)
-        d = torso - obs.torso
-        dur = max(1.0, 0.5 * np.pi * abs(d) / 0.07)  # cosine profile, peak 0.07 m/s (limit 0.1)
-        t = np.linspace(0.0, dur, 40)
-        s = 0.5 * (1 - np.cos(np.pi * t / dur))
-        sd = 0.5 * np.pi / dur * np.sin(np.pi * t / dur)
-        q = np.column_stack([np.tile(obs.q_arm, (len(t), 1)), obs.torso + s * d])
-        qd = np.column_stack([np.zeros((len(t), 7)), sd * d])
-        robot.execute(robot.new_plan(t, q, qd, joint_names=names), timeout=dur + 10.0)
+        t, q, qd = torso_move(obs.q_arm, obs.torso, torso)
+        robot.execute(robot.new_plan(t, q, qd, joint_names=names), timeout=float(t[-1]) + 10.0)
 
     def optimize_trajectory(self, ex_id: str, params: dict | None = None, closed_loop: bool = True,
                             frames: int = LOOK_FRAMES, flag_below: float | None = None) -> dict:

@@ -154,16 +154,21 @@ def test_plan_needs_the_heartbeat_of_its_own_session(model):
     assert ev.state == "aborted" and "console_a" in ev.reason
 
 
-def test_grasp_carry_and_release(model):
+def _holding_the_box(model):
+    """A sim whose gripper has closed on the box (put where the gripper is, its grasp frame on the
+    pad centre): (sim, box, time)."""
     sim = _sim(model)
     box = sim.world.objects["box"]
-    # put the box where the gripper is, its grasp frame on the pad centre
-    T_we = sim.T_wb() @ sim.T_be()
-    box.T_wo = T_we @ invert(box.obj.T_o_pinch)
+    box.T_wo = sim.T_wb() @ sim.T_be() @ invert(box.obj.T_o_pinch)
     t = _run(sim, 0.0, 0.1)
     sim.on_gripper(0.0, t)
     t = _run(sim, t, t + 1.2)
     assert sim.attached == "box"
+    return sim, box, t
+
+
+def test_grasp_carry_and_release(model):
+    sim, box, t = _holding_the_box(model)
     assert sim.gap == pytest.approx(box.grasp_width)
     T_eo = invert(sim.T_wb() @ sim.T_be()) @ box.T_wo
     sim.on_trajectory(_plan(sim, "s-1", seconds=1.0), t)
@@ -186,14 +191,7 @@ def test_grasp_carry_and_release(model):
 def test_held_object_slips_up_instead_of_passing_through_its_support(model):
     import dataclasses
 
-    sim = _sim(model)
-    box = sim.world.objects["box"]
-    T_we = sim.T_wb() @ sim.T_be()
-    box.T_wo = T_we @ invert(box.obj.T_o_pinch)
-    t = _run(sim, 0.0, 0.1)
-    sim.on_gripper(0.0, t)
-    t = _run(sim, t, t + 1.2)
-    assert sim.attached == "box"
+    sim, box, t = _holding_the_box(model)
     z_held = float(box.T_wo[2, 3])
     # a surface appears 3 cm above the held box's bottom, right under it: the box is pressed onto
     # it and slips up in the fingers (not pushed through), and keeps that offset afterwards

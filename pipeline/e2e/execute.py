@@ -190,24 +190,17 @@ def execute_plan(clock: SimClock, q_waypoints: np.ndarray, closed: np.ndarray, v
 def move_torso(clock: SimClock, torso: float) -> bool:
     """Raise or lower the torso to ``torso`` [m] with the arm held (a cosine profile at <= 0.07
     m/s, as the console moves it); False when the robot refuses or does not get there."""
-    from robot_bridge.plan import TrajectoryPlan
+    from robot_bridge.plan import TrajectoryPlan, torso_move
 
     sim = clock.sim
     arm = list(sim.model.arm_joints)
     names = arm + [sim.model.torso_joint]
-    q_arm = sim.q[[sim._col[n] for n in arm]].copy()
     t0 = float(sim.q[sim._col[sim.model.torso_joint]])
-    d = float(torso) - t0
-    if abs(d) < 0.005:
+    if abs(float(torso) - t0) < 0.005:
         return True
-    dur = max(1.0, 0.5 * np.pi * abs(d) / 0.07)
-    t = np.linspace(0.0, dur, 40)
-    s = 0.5 * (1.0 - np.cos(np.pi * t / dur))
-    sd = 0.5 * np.pi / dur * np.sin(np.pi * t / dur)
-    q = np.column_stack([np.tile(q_arm, (len(t), 1)), t0 + s * d])
-    qd = np.column_stack([np.zeros((len(t), len(arm))), sd * d])
+    t, q, qd = torso_move(sim.q[[sim._col[n] for n in arm]], t0, torso)
     sim.on_trajectory(TrajectoryPlan.from_arrays(clock.next_id(), names, t, q, qd), clock.t)
     if any(e.state in ("refused", "duplicate") for e in sim.drain_events()):
         return False
-    done = clock.run(dur + 5.0, until=lambda: sim.active is None)
+    done = clock.run(float(t[-1]) + 5.0, until=lambda: sim.active is None)
     return bool(done and abs(float(sim.q[sim._col[sim.model.torso_joint]]) - torso) < 0.005)

@@ -83,7 +83,7 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
         except AlignmentError as exc:
             errors[n] = exc.message if hasattr(exc, "message") else str(exc)
         if chain_from is not None and (n in errors or poses[n].flagged):
-            chained = _chain(est, chain_from, n, live, lidx, config)
+            chained = _chain(chain_from, n, live, lidx, config)
             if chained is not None:
                 poses[n] = chained
                 errors.pop(n, None)
@@ -98,7 +98,7 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
 CHAIN_RATIO = 0.9  # ours
 
 
-def _chain(est: FeatureEstimator, before: Look, name: str, live, lidx, config: AlignConfig) -> RelativePose | None:
+def _chain(before: Look, name: str, live, lidx, config: AlignConfig) -> RelativePose | None:
     """ΔT of ``name`` through the earlier look (see :func:`look`); None when that does not work."""
     p0 = before.poses.get(name)
     if p0 is None or p0.flagged:

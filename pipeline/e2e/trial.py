@@ -104,6 +104,22 @@ def _checks(res, collision: bool = True) -> tuple[bool, str]:
     return True, ""
 
 
+def _drive(clock: SimClock, p1, torso: float, cfg: E2EConfig, row: dict, stage: str):
+    """The base to Stage I's pose on odometry, then the torso to its height: (drive result, torso)."""
+    dr = drive_base(clock, tuple(p1.base), cfg.drive_timeout)
+    if not dr.reached:
+        raise TrialStop("failed", stage, f"the base did not reach its goal in {cfg.drive_timeout:.0f} s")
+    return dr, _set_torso(clock, p1, torso, row)
+
+
+def _look_again(prep: PreparedDemo, demo: DemoFrames, sim, workdir: Path, cfg: E2EConfig, seed: int, k: int,
+                first: Look):
+    """The closed loop's look number ``k`` + 2 (chained through the ``first`` look where needed) and the
+    reference rebuilt from it: (look, (T_be, grasp row, release row, frames))."""
+    lk = _look(prep, demo, sim, workdir / f"look{1 + k}", cfg, seed * 10 + 2 + k, "look_again", chain_from=first)
+    return lk, hrt1_reference(prep, lk)
+
+
 def _set_torso(clock: SimClock, p1, torso: float, row: dict) -> float:
     """The torso to Stage I's height (:func:`pipeline.planning.plan_base` may choose another)."""
     if abs(p1.torso_lift - torso) < 0.005:
@@ -168,21 +184,17 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         row["base_goal"] = [float(v) for v in p1.base]
         stage = "drive"
         clock.log = Log()
-        dr = drive_base(clock, tuple(p1.base), cfg.drive_timeout)
+        dr, torso = _drive(clock, p1, torso, cfg, row, stage)
         row["drive"] = {"reached": dr.reached, "seconds": dr.seconds, "odom_error_m": dr.odom_error_m,
                         "odom_error_rad": dr.odom_error_rad}
-        if not dr.reached:
-            raise TrialStop("failed", stage, f"the base did not reach its goal in {cfg.drive_timeout:.0f} s")
-        torso = _set_torso(clock, p1, torso, row)
         if method == "hrt1":
             stage = "look_again"
-            lk2 = _look(prep, demo, sim, workdir / "look1", cfg, placement.seed * 10 + 2, stage, chain_from=lk)
+            row["base_retries"] = 0
+            lk2, (T_be2, gi, ri, frames) = _look_again(prep, demo, sim, workdir, cfg, placement.seed, 0, lk)
             sec["segment2"], sec["align2"] = lk2.seconds["segment"], lk2.seconds["align"]
             row["chained"] = [n for n, p in lk2.poses.items() if p.stats.get("chained")]
-            T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
             points2, target2 = lk2.points_b, lk2.target_b
             T_w_frame = sim.T_wb()  # the frame the reference was perceived in, truly
-            row["base_retries"] = 0
         else:
             T_nb = dr.T_new_old
             T_be2 = T_nb[None] @ T_be
@@ -208,9 +220,8 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
             row["base_retries"] += 1
             row.setdefault("replaced_because", []).append(why)
             stage = "plan_base_again"
-            req, robot = _request(T_be2, points2, sim.q[arm_cols].copy(), torso, gi, ri, frames, target2)
             try:
-                p1 = plan_base(req, method="hrt1")
+                p1 = plan_base(req2, method="hrt1")
             except NoSolutionFound as exc:
                 if p2 is not None:  # keep the plan we have: it is valid, if not as close
                     stage = "plan_joints"
@@ -218,19 +229,15 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
                 raise TrialStop("failed", stage, str(exc)) from None
             stage = "drive_again"
             T_wb_then = sim.T_wb()
-            dr = drive_base(clock, tuple(p1.base), cfg.drive_timeout)
-            if not dr.reached:
-                raise TrialStop("failed", stage, f"the base did not reach its goal in {cfg.drive_timeout:.0f} s")
-            torso = _set_torso(clock, p1, torso, row)
+            dr, torso = _drive(clock, p1, torso, cfg, row, stage)
             row.setdefault("drive_again", []).append({"seconds": dr.seconds, "odom_error_m": dr.odom_error_m,
                                                       "moved_m": float(np.linalg.norm(
                                                           (invert(T_wb_then) @ sim.T_wb())[:2, 3]))})
             stage = "look_again"
-            lk2 = _look(prep, demo, sim, workdir / f"look{1 + row['base_retries']}", cfg,
-                        placement.seed * 10 + 2 + row["base_retries"], stage, chain_from=lk)
+            lk2, (T_be2, gi, ri, frames) = _look_again(prep, demo, sim, workdir, cfg, placement.seed,
+                                                       row["base_retries"], lk)
             sec["align2"] += lk2.seconds["align"]
             sec["stage1"] += float(p1.seconds.get("stage1", 0.0))
-            T_be2, gi, ri, frames = hrt1_reference(prep, lk2)
             points2, target2 = lk2.points_b, lk2.target_b
             T_w_frame = sim.T_wb()
             stage = "plan_joints"

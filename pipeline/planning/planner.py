@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -246,8 +246,6 @@ def plan_base(request: PlanRequest, method: str = "hrt1", config: PlanConfig | N
     request's torso height, the other heights are tried, nearest first, and the plan says which
     one it used (``Plan.torso_lift``: raise or lower the torso to it before Stage II). A reference
     held high with a top-down grasp can need a lower torso (the arm bends down from the shoulder)."""
-    import dataclasses
-
     try:
         return plan(request, method=method, fixed_base=False, config=config)
     except NoSolutionFound as exc:
@@ -260,7 +258,7 @@ def plan_base(request: PlanRequest, method: str = "hrt1", config: PlanConfig | N
             continue
         tried.append(torso)
         try:
-            return plan(dataclasses.replace(request, torso_lift=float(torso)), method=method, fixed_base=False,
+            return plan(replace(request, torso_lift=float(torso)), method=method, fixed_base=False,
                         config=config)
         except NoSolutionFound as exc:
             if exc.status != PlanStatus.UNREACHABLE.value:
