@@ -49,6 +49,10 @@ class BaseControllerConfig:
     heading_tol: float = 0.02  # [rad]
     rate: float = 20.0  # [Hz] control loop of the console-side driver
     allow_reverse: bool = True
+    # [s] a robot that stopped for a missed heartbeat (a busy console, a lossy link) while this
+    # console is still sending them: wait this long for it to see us again, then drive on from
+    # where it stopped (a new command stream from fresh odometry, nothing replayed); 0 = give up
+    link_grace: float = 1.0
 
     def __post_init__(self) -> None:
         if not (self.k_rho > 0 and self.k_beta < 0 and self.k_alpha > self.k_rho):
@@ -56,6 +60,8 @@ class BaseControllerConfig:
                              f"(got {self.k_rho}, {self.k_beta}, {self.k_alpha})")
         if self.max_linear <= 0 or self.max_angular <= 0 or self.rate <= 0:
             raise InputError("BaseControllerConfig: speed limits and rate must be > 0")
+        if not self.link_grace >= 0:
+            raise InputError(f"BaseControllerConfig: link_grace must be >= 0 [s], got {self.link_grace}")
 
 
 class BaseController:
@@ -76,6 +82,12 @@ class BaseController:
             d = wrap(err - self._prev_err) / dt
         self._phase, self._prev_err = phase, err
         return d
+
+    def halted(self) -> None:
+        """The base was stopped from outside (the robot's own safety stop): start again from rest,
+        so the acceleration limits hold and no stale derivative kicks in."""
+        self._v = self._w = 0.0
+        self._prev_err, self._phase = None, ""
 
     def errors(self, pose) -> tuple[float, float]:
         """(distance [m], heading error [rad]) of ``pose`` to the goal."""

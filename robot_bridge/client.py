@@ -627,6 +627,7 @@ class ZenohRobot(Robot):
         period = 1.0 / cfg.rate
         t_prev = t0
         reason = ""
+        pauses = 0
         try:
             while True:
                 now = time.monotonic()
@@ -635,8 +636,19 @@ class ZenohRobot(Robot):
                     reason = "odometry went stale (no odom for 0.5 s)"
                     break
                 st = self.status()
+                if st.answering and not st.estop and st.mode == "no_console" and self._sending_heartbeats():
+                    st = self._wait_seen_again(cfg.link_grace)
+                    if st.ok:
+                        pauses += 1
+                        log.warning("drive: robot %r stopped for a missed heartbeat; seen again, driving on "
+                                    "(pause %d)", self.prefix, pauses)
+                        ctl.halted()
+                        t_prev = time.monotonic()
+                        continue
                 if not st.answering or st.estop or st.mode == "no_console":
                     reason = f"stopped: {st.text()}"
+                    if st.mode == "no_console" and self._sending_heartbeats():
+                        reason += f" (it did not see this console's heartbeat again within {cfg.link_grace:.1f} s)"
                     break
                 v, w = ctl.update(od.planar, now - t_prev)
                 t_prev = now
@@ -652,7 +664,21 @@ class ZenohRobot(Robot):
                 self._put("cmd_vel", M.TwistMsg(0.0, 0.0))
         od = self.odometry(max_age=None)
         rho, eth = ctl.errors(od.planar) if od is not None else (math.nan, math.nan)
-        return DriveResult(ctl.done, rho, eth, time.monotonic() - t0, reason)
+        return DriveResult(ctl.done, rho, eth, time.monotonic() - t0, reason, pauses)
+
+    def _sending_heartbeats(self) -> bool:
+        return self._hb_thread is not None and self._hb_thread.is_alive()
+
+    def _wait_seen_again(self, grace: float) -> RobotStatus:
+        """Wait up to ``grace`` [s] for the robot's status to list this session among its live
+        consoles again; an e-stop or a silent robot ends the wait. The last status."""
+        def done() -> bool:
+            v = self._status.values if self._status is not None else {}
+            return v.get("estop") == "true" or self.session_id in str(v.get("consoles", "")).split(",")
+
+        with self._cond:
+            self._cond.wait_for(done, grace)
+        return self.status()
 
     def stats(self, timeout: float = 1.0) -> dict | None:
         """The robot side's JSON stats (receive latencies per command key, counters)."""

@@ -109,6 +109,7 @@ class DriveResult:
     heading_error: float  # [rad]
     seconds: float
     reason: str = ""
+    link_pauses: int = 0  # robot stops for a missed heartbeat that the drive waited out
 
 
 class Robot(abc.ABC):

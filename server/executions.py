@@ -561,7 +561,8 @@ class Executions:
         try:
             res = robot.drive_base((goal["x"], goal["y"], goal["theta"]), frame="base", timeout=60.0)
             detail = {"reached": res.reached, "position_error_m": res.position_error,
-                      "heading_error_rad": res.heading_error, "seconds": res.seconds, "reason": res.reason}
+                      "heading_error_rad": res.heading_error, "seconds": res.seconds, "reason": res.reason,
+                      "link_pauses": res.link_pauses}
             if res.reached:
                 self._set_torso(robot, torso)
                 detail["torso"] = torso

@@ -342,3 +342,37 @@ def test_drive_base_to_a_pose_on_odometry(robot):
     assert np.hypot(gt[0] - T_goal[0, 3], gt[1] - T_goal[1, 3]) < 0.02
     assert abs(np.arctan2(np.sin(gt[2] - 0.3 - gt0[2]), np.cos(gt[2] - 0.3 - gt0[2]))) < 0.03
     assert _wait(lambda: robot.status().mode == "idle", 1.0)  # stopped at the goal
+
+
+def _drop_heartbeats(robot, monkeypatch, start: float, seconds: float) -> None:
+    """Fault injection: this console's heartbeats are lost on the link from ``start`` for
+    ``seconds`` (everything else gets through), as on a lossy wifi or a starved console."""
+    put = robot._put
+    t0 = time.monotonic()
+
+    def lossy(name, msg):
+        if name == "heartbeat" and start <= time.monotonic() - t0 < start + seconds:
+            return
+        put(name, msg)
+
+    monkeypatch.setattr(robot, "_put", lossy)
+
+
+def test_drive_waits_out_a_heartbeat_gap_and_drives_on(robot, monkeypatch):
+    """The robot stops the base for a missed heartbeat (its own safety); the drive sees this
+    console is still sending them, waits until the robot lists it again, and goes on to the goal."""
+    _drop_heartbeats(robot, monkeypatch, 1.0, 0.6)
+    res = robot.drive_base((-0.25, -0.1, -0.3), frame="base", timeout=20)
+    assert res.reached, res
+    assert res.link_pauses == 1, res
+
+
+def test_drive_gives_up_when_the_robot_does_not_see_the_console_again(robot, monkeypatch):
+    _drop_heartbeats(robot, monkeypatch, 0.8, 5.0)
+    t0 = time.monotonic()
+    res = robot.drive_base((0.3, 0.0, 0.0), frame="base", timeout=20)
+    assert not res.reached and res.link_pauses == 0
+    assert "no_console" in res.reason and "did not see this console's heartbeat again within 1.0 s" in res.reason
+    assert time.monotonic() - t0 < 3.5  # 0.8 s + the 0.35 s robot timeout + the 1 s grace, and no more
+    monkeypatch.undo()
+    assert _wait(lambda: robot.status().ok, 2.0)  # heartbeats back: the robot takes commands again
