@@ -109,6 +109,7 @@ class SimFetch:
         self.hb: dict[str, float] = {}  # session -> monotonic time of its last heartbeat
         self.hb_session = ""
         self.hb_stamp = 0.0
+        self.hb_gap_max = 0.0  # [s] longest time between two heartbeats of one session
         self.stop_reason = ""
         # plans
         self.active: _Active | None = None
@@ -162,6 +163,11 @@ class SimFetch:
     def on_heartbeat(self, session: str, stamp: float, now: float) -> None:
         if session != self.hb_session:
             log.info("heartbeat from console session %r", session)
+        prev = self.hb.get(session)
+        if prev is not None:  # how regular the console's heartbeat is (stats: a starved console shows here)
+            self.hb_gap_max = max(self.hb_gap_max, now - prev)
+            if now - prev > self.cfg.heartbeat_timeout:
+                self.counters["heartbeat_gaps"] += 1
         self.hb_last, self.hb_session, self.hb_stamp = now, session, stamp
         self.hb[session] = now
         if len(self.hb) > 64:  # forget the stalest sessions

@@ -257,7 +257,8 @@ class SimRobotNode:
             counters = dict(self.robot.counters)
         body = {"latency_ms": {k: list(v) for k, v in self._latency.items()},
                 "malformed": dict(self.malformed), "counters": counters,
-                "loop_overruns": self.loop_overruns, "frames_sent": self.frames_sent}
+                "loop_overruns": self.loop_overruns, "frames_sent": self.frames_sent,
+                "heartbeat_gap_max_s": round(self.robot.hb_gap_max, 4)}
         query.reply(self.keys.stats, json.dumps(body))
 
     # ------------------------------------------------------------------ output
