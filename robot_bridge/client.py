@@ -173,6 +173,7 @@ class ZenohRobot(Robot):
         self._status: M.DiagnosticMsg | None = None
         self._status_at = -math.inf
         self._skews: collections.deque = collections.deque(maxlen=21)
+        self._skew = float("nan")  # [s] median robot clock - console clock
         self._cam: dict[str, dict[float, object]] = {k: {} for k in ("rgb", "depth", "info", "pose")}
         self._frame: CameraFrame | None = None
         self.frames_received = 0
@@ -313,6 +314,7 @@ class ZenohRobot(Robot):
             wt = m.get_float("wall_time")
             if math.isfinite(wt):
                 self._skews.append(wt - now_wall)
+                self._skew = float(np.median(self._skews))  # here, not on every status() read
             self._cond.notify_all()
 
     def _on_plan_status(self, m: M.DiagnosticMsg) -> None:
@@ -383,11 +385,9 @@ class ZenohRobot(Robot):
 
     def status(self) -> RobotStatus:
         with self._lock:
-            m, at = self._status, self._status_at
-            skews = list(self._skews)
+            m, at, skew = self._status, self._status_at, self._skew
         age = time.monotonic() - at
         answering = m is not None and age <= self.status_timeout
-        skew = float(np.median(skews)) if skews else float("nan")
         warnings = []
         if math.isfinite(skew) and abs(skew) > self.max_clock_skew:
             warnings.append(f"clock skew {skew:+.2f} s between robot and console (stamps are shown as "

@@ -8,6 +8,7 @@ bound beyond loopback. ``?token=`` is accepted where a browser cannot set header
 from __future__ import annotations
 
 import asyncio
+import gc
 import contextlib
 import json
 import secrets
@@ -66,12 +67,45 @@ class TrajectoryRequest(BaseModel):
     params: dict[str, Any] = Field(default_factory=dict, description="Stage II parameters, e.g. {'method': 'hrt1'}")
 
 
+class _BodyLimitAndNosniff:
+    """Pure ASGI middleware (starlette's ``@app.middleware("http")`` wraps every request in extra
+    tasks and streams: a third of the time of a small read under load): refuse a body over the
+    console's limit by its Content-Length before reading it (413), and mark every response
+    ``X-Content-Type-Options: nosniff``."""
+
+    def __init__(self, app, max_bytes: int, max_mb: float):
+        self.app, self.max_bytes, self.max_mb = app, int(max_bytes), float(max_mb)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for k, v in scope["headers"]:
+            if k == b"content-length" and v.isdigit() and int(v) > self.max_bytes:
+                resp = JSONResponse({"detail": f"the request body is {int(v) / 2**20:.1f} MiB, over the "
+                                               f"console's limit of {self.max_mb:.0f} MiB"}, status_code=413)
+                return await resp(scope, receive, send)
+
+        async def send_nosniff(msg):
+            if msg["type"] == "http.response.start":
+                headers = list(msg.get("headers", ()))
+                if not any(k.lower() == b"x-content-type-options" for k, _ in headers):
+                    headers.append((b"x-content-type-options", b"nosniff"))
+                msg = {**msg, "headers": headers}
+            await send(msg)
+
+        return await self.app(scope, receive, send_nosniff)
+
+
 def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI:
     console = console or Console(config)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         await asyncio.to_thread(console.start)
+        # the imports (torch, pinocchio, viser) leave millions of long-lived objects: frozen, a
+        # full collection no longer walks them (it stalled every request ~0.1 s under load)
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:
@@ -119,15 +153,7 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
             parts.append(f"{loc or 'body'}: {e.get('msg')}")
         return problem(422, "invalid request: " + "; ".join(parts))
 
-    @app.middleware("http")
-    async def _limit(request: Request, call_next):
-        n = request.headers.get("content-length")
-        if n is not None and n.isdigit() and int(n) > config.max_upload_bytes:
-            return problem(413, f"the request body is {int(n) / 2**20:.1f} MiB, over the console's limit of "
-                                f"{config.max_upload_mb:.0f} MiB")
-        resp = await call_next(request)
-        resp.headers.setdefault("X-Content-Type-Options", "nosniff")
-        return resp
+    app.add_middleware(_BodyLimitAndNosniff, max_bytes=config.max_upload_bytes, max_mb=config.max_upload_mb)
 
     # ------------------------------------------------------------------ auth
 
@@ -137,7 +163,8 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
             return h[7:].strip()
         return request.query_params.get("token")
 
-    def write_access(request: Request) -> None:
+    # async: a sync dependency costs every request a hop to the thread pool
+    async def write_access(request: Request) -> None:
         tok = _token_of(request)
         if not tok:
             raise AuthError("this endpoint changes something or touches the robot: send "
@@ -145,9 +172,9 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
         if not secrets.compare_digest(tok, console.token):
             raise AuthError("wrong token (see the console's data dir, file 'token')")
 
-    def read_access(request: Request) -> None:
+    async def read_access(request: Request) -> None:
         if config.auth_everywhere:
-            write_access(request)
+            await write_access(request)
 
     R = Depends(read_access)
     W = Depends(write_access)
@@ -178,20 +205,27 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
     # ------------------------------------------------------------------ demos
 
     @app.get("/api/demos", tags=["demos"], dependencies=[R], responses=errors(401))
-    async def list_demos():
-        return await run(console.library.list)
+    async def list_demos(relooks: bool = Query(False, description="also list the folders of executions' "
+                                                                   "second looks (role 'relook')")):
+        demos = console.library.list()  # cached summaries + a few stat() calls: on the loop
+        return demos if relooks else [d for d in demos if d.get("role") != "relook"]
 
     @app.get("/api/demos/{name}", tags=["demos"], dependencies=[R], responses=errors(401, 404, 422))
     async def demo_detail(name: str):
-        d = await run(console.library.detail, name)
-        d["jobs"] = await run(console.store.list_jobs, name, None, 50)
-        return d
+        def read():
+            d = console.library.detail(name)
+            d["jobs"] = console.store.list_jobs(name, None, 50)
+            return d
+
+        return read()  # cached until the demo changes; SQLite read (indexed, WAL): on the loop
 
     @app.get("/api/demos/{name}/frames/{index}/{kind}.jpg", tags=["demos"], dependencies=[R],
              responses={**errors(401, 404, 422), 200: {"content": {"image/jpeg": {}}}},
              response_class=Response)
     async def frame_image(name: str, index: int, kind: str):
-        data = await run(console.library.image, name, index, kind)
+        data = console.library.cached_image(name, index, kind)  # on the loop; rendering in a thread
+        if data is None:
+            data = await run(console.library.image, name, index, kind)
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=5"})
 
     @app.post("/api/demos/import", tags=["demos"], dependencies=[W], status_code=201,
@@ -273,7 +307,7 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
 
     @app.get("/api/jobs", tags=["jobs"], dependencies=[R], responses=errors(401))
     async def list_jobs(demo: str | None = None, status: str | None = None, limit: int = Query(100, ge=1, le=1000)):
-        return await run(console.store.list_jobs, demo, status, limit)
+        return console.store.list_jobs(demo, status, limit)  # indexed SQLite read: on the loop
 
     @app.post("/api/jobs", tags=["jobs"], dependencies=[W], status_code=202, responses=errors(401, 404, 422))
     async def submit_job(req: JobRequest):
@@ -292,9 +326,12 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
 
     @app.get("/api/jobs/{job_id}", tags=["jobs"], dependencies=[R], responses=errors(401, 404))
     async def get_job(job_id: str):
-        job = await run(_job, job_id)
-        job["log_tail"] = [r["line"] for r in (await run(console.store.job_log, job_id))[-30:]]
-        return job
+        def read():
+            job = _job(job_id)
+            job["log_tail"] = console.store.job_log_tail(job_id, 30)
+            return job
+
+        return read()  # two indexed SQLite reads: on the loop, no thread hop
 
     @app.get("/api/jobs/{job_id}/log", tags=["jobs"], dependencies=[R], responses=errors(401, 404))
     async def job_log(job_id: str, since: int = 0):
@@ -419,7 +456,7 @@ def create_app(config: ConsoleConfig, console: Console | None = None) -> FastAPI
 
     @app.get("/api/robot", tags=["robot"], dependencies=[R], responses=errors(401))
     async def robot_status():
-        return await run(console.robot.status)
+        return console.robot.status()  # in memory, under short locks: no thread hop
 
     @app.post("/api/robot/estop", tags=["robot"], dependencies=[W], responses=errors(401, 503))
     async def estop():

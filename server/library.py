@@ -8,6 +8,7 @@ LRU cache; nothing here writes into a demo folder.
 from __future__ import annotations
 
 import collections
+import copy
 import io
 import json
 import re
@@ -82,6 +83,7 @@ class Library:
         self.trash_dir.mkdir(parents=True, exist_ok=True)
         self._images = _LRU(512)
         self._summaries: dict[str, tuple[tuple, dict]] = {}
+        self._details: dict[str, tuple[tuple, dict]] = {}
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ reading
@@ -95,8 +97,8 @@ class Library:
 
     def _stamp(self, p: Path) -> tuple:
         out = p / "out"
-        return (_mtime(p), _mtime(p / "meta.json"), _mtime(out), _mtime(out / "masks"), _mtime(out / "hands.npz"),
-                _mtime(out / "transfer" / "latest.json"))
+        return (_mtime(p), _mtime(p / "meta.json"), _mtime(p / "rgb"), _mtime(out), _mtime(out / "masks"),
+                _mtime(out / "hands.npz"), _mtime(out / "transfer" / "latest.json"))
 
     def list(self) -> list[dict]:
         out = []
@@ -144,22 +146,33 @@ class Library:
         s = dict(self.summary(name))
         if not s.get("ok"):
             return s
-        demo = open_demo(p, check="structure")
-        s.update({"frame_ids": demo.frame_ids, "K": demo.K.tolist(), "meta": demo.meta.to_dict(),
-                  "image_size": list(demo.image_size[::-1]),
-                  "images": {k: f"/api/demos/{name}/frames/{{i}}/{k}.jpg" for k in IMAGE_KINDS}})
+        stamp = self._stamp(p)
+        cached = self._details.get(name)
+        if cached is None or cached[0] != stamp:  # the page polls this: open the demo only when it changed
+            demo = open_demo(p, check="structure")
+            cached = (stamp, {"frame_ids": demo.frame_ids, "K": demo.K.tolist(), "meta": demo.meta.to_dict(),
+                              "image_size": list(demo.image_size[::-1]),
+                              "images": {k: f"/api/demos/{name}/frames/{{i}}/{k}.jpg" for k in IMAGE_KINDS}})
+            self._details[name] = cached
+        s.update(copy.deepcopy(cached[1]))
         return s
 
     # ------------------------------------------------------------------ images
 
+    def cached_image(self, name: str, index: int, kind: str) -> bytes | None:
+        """The JPEG if it is cached and the demo has not changed since (a few stat() calls), else None."""
+        if kind not in IMAGE_KINDS:
+            return None
+        return self._images.get((name, index, kind, self._stamp(self.path(name))))
+
     def image(self, name: str, index: int, kind: str) -> bytes:
         if kind not in IMAGE_KINDS:
             raise LibraryError(f"image kind {kind!r} unknown; use one of {', '.join(IMAGE_KINDS)}", 404)
-        p = self.path(name)
-        key = (name, index, kind, self._stamp(p))
-        hit = self._images.get(key)
+        hit = self.cached_image(name, index, kind)
         if hit is not None:
             return hit
+        p = self.path(name)
+        key = (name, index, kind, self._stamp(p))
         demo = open_demo(p, check="structure")
         if not 0 <= index < demo.num_frames:
             raise LibraryError(f"frame {index} out of range: demo {name!r} has frames 0..{demo.num_frames - 1}", 404)
@@ -292,6 +305,7 @@ class Library:
         tid = f"{name}@{time.strftime('%Y%m%d-%H%M%S')}-{int(time.time() * 1000) % 1000:03d}"
         p.rename(self.trash_dir / tid)
         self._summaries.pop(name, None)
+        self._details.pop(name, None)
         self._images.clear()
         return {"deleted": name, "trash_id": tid, "restore": f"/api/trash/{tid}/restore"}
 

@@ -25,6 +25,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     reused_from TEXT, execution TEXT, created REAL NOT NULL, started REAL, finished REAL
 );
 CREATE INDEX IF NOT EXISTS jobs_key ON jobs(cache_key, status);
+CREATE INDEX IF NOT EXISTS jobs_demo ON jobs(demo, created);
+CREATE INDEX IF NOT EXISTS jobs_created ON jobs(created);
 CREATE TABLE IF NOT EXISTS job_log (
     job_id TEXT NOT NULL, seq INTEGER NOT NULL, ts REAL NOT NULL, line TEXT NOT NULL,
     PRIMARY KEY (job_id, seq)
@@ -133,6 +135,11 @@ class Store:
             seq = int(row[0])
             self._db.execute("INSERT INTO job_log VALUES (?,?,?,?)", (job_id, seq, time.time(), line[:4000]))
         return seq
+
+    def job_log_tail(self, job_id: str, n: int = 30) -> list[str]:
+        """The last ``n`` log lines, oldest first (the job view polls this: not the whole log)."""
+        rows = self._q("SELECT line FROM job_log WHERE job_id = ? ORDER BY seq DESC LIMIT ?", (job_id, int(n)))
+        return [r["line"] for r in reversed(rows)]
 
     def job_log(self, job_id: str, since: int = 0) -> list[dict]:
         return [dict(r) for r in self._q("SELECT seq, ts, line FROM job_log WHERE job_id = ? AND seq >= ?"

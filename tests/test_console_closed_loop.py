@@ -124,6 +124,9 @@ def test_closed_loop_by_default_records_the_second_look(con, cl, sim, scene):
     assert rl["error_vs_truth"]["second_look"]["translation_m"] < 0.02
     d = cl.get(f"/api/demos/{live2}").json()
     assert d["frames"] == 5 and d["role"] == "relook"
+    # the demo browser lists demos and live scenes; second looks only when asked for
+    assert live2 not in {x["name"] for x in cl.get("/api/demos").json()}
+    assert live2 in {x["name"] for x in cl.get("/api/demos?relooks=true").json()}
     exdir = con.config.data / "executions" / eid
     assert (exdir / "reference.npz").is_file() and (exdir / "reference_look2.npz").is_file()
     steps = [(s["step"], s["status"]) for s in x["steps"]]

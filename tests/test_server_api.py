@@ -128,6 +128,33 @@ def test_demo_list_detail_images(cl):
     assert cl.get("/api/demos/sample/frames/0/x.jpg").status_code == 404
     r = cl.get("/api/demos/nope")
     assert r.status_code == 404 and "'nope' not found" in r.json()["detail"]
+    assert r.headers["x-content-type-options"] == "nosniff"  # on errors too (the ASGI middleware)
+
+
+def test_demo_detail_is_cached_until_the_demo_changes_on_disk(scene, tmp_path):
+    """The pages poll the detail: it is kept per demo and rebuilt when its files change."""
+    import json
+    import shutil
+
+    from server.library import Library
+
+    lib = Library(tmp_path)
+    shutil.copytree(scene / "demo", lib.demos_dir / "d")
+    d1 = lib.detail("d")
+    n = len(d1["frame_ids"])
+    d1["meta"]["task"] = "changed by the caller"  # a copy: the cache is not touched
+    assert lib.detail("d")["meta"]["task"] != "changed by the caller"
+    last = sorted((lib.demos_dir / "d" / "rgb").iterdir())[-1]
+    last.unlink()
+    for sub in ("depth", "pose"):
+        next((lib.demos_dir / "d" / sub).glob(last.stem + ".*")).unlink()
+    d2 = lib.detail("d")
+    assert d2.get("ok"), d2
+    assert len(d2["frame_ids"]) == n - 1 and lib.summary("d")["frames"] == n - 1
+    meta = json.loads((lib.demos_dir / "d" / "meta.json").read_text())
+    meta["task"] = "a new task text"
+    (lib.demos_dir / "d" / "meta.json").write_text(json.dumps(meta))
+    assert lib.detail("d")["meta"]["task"] == "a new task text"
 
 
 def test_bad_names_and_traversal(cl):
