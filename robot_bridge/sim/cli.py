@@ -72,6 +72,12 @@ def run(args) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     node = SimRobotNode(cfg, zc, scene=args.scene).start()
+    # the imports (pinocchio, numpy, the renderer) leave many long-lived objects: frozen, a full
+    # garbage collection does not walk them and stall the command callbacks
+    import gc
+
+    gc.collect()
+    gc.freeze()
     where = f", scene {node.scene.root}" if node.scene is not None else ""
     print(f"sim-robot ready: prefix {cfg.prefix}, listen {list(zc.listen)}, connect {list(zc.connect)}{where}",
           flush=True)
