@@ -68,6 +68,38 @@ def test_refine_drops_outliers_and_duplicates_keeps_first():
     assert len(r.kept_indices) + len(r.dropped) == len(Tn)
 
 
+def _wipe_reference(rng, noise_m=0.0):
+    """A carry (30 frames), then 3 back-and-forth strokes of 6 cm at 3 frames per stroke (a
+    wipe at 10 fps), then a rest (15 frames); positions only, the rotation fixed."""
+    carry = np.linspace([0.9, -0.2, 0.9], [0.8, 0.1, 0.8], 30)
+    u = np.array([0, 1, 2, 3, 2, 1] * 3 + [0], float) / 3.0  # 0 -> 6 cm -> 0, three times
+    strokes = carry[-1] + np.outer(0.06 * u, [1.0, 0.0, 0.0])
+    rest = np.repeat(strokes[-1:], 15, axis=0) + np.outer(np.linspace(0, 0.02, 15), [0, 0, 1.0])
+    P = np.concatenate([carry, strokes[1:], rest[1:]])
+    T = np.tile(np.eye(4), (len(P), 1, 1))
+    T[:, :3, :3] = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]], float)
+    T[:, :3, 3] = P + rng.normal(0, noise_m, P.shape)
+    return T, P, slice(29, 48)
+
+
+def test_refine_smoothing_keeps_fast_strokes_and_still_smooths_noise():
+    """The adaptive (ICI) window keeps a wipe's strokes of 3 frames that the fixed ±4-pose
+    cubic erases, and still takes out most of the noise where the hand moves slowly."""
+    from pipeline.planning.config import RefineConfig
+
+    rng = np.random.default_rng(5)
+    T, P, wipe = _wipe_reference(rng, noise_m=0.003)
+    travel = lambda X: np.linalg.norm(np.diff(X[wipe], axis=0), axis=1).sum()  # noqa: E731
+    fixed = refine_reference(T, 0, len(T) - 1, cfg=RefineConfig(smooth_adapt_gamma=0.0, dup_m=0.0))
+    adapt = refine_reference(T, 0, len(T) - 1, cfg=RefineConfig(dup_m=0.0))
+    assert fixed.smoothed and adapt.smoothed and len(adapt.kept_indices) == len(T)
+    assert travel(fixed.T_be[:, :3, 3]) < 0.6 * travel(P)  # the strokes flattened
+    assert travel(adapt.T_be[:, :3, 3]) > 0.7 * travel(P)  # 0.77-0.91 over seeds 0-4; fixed: 0.31-0.34
+    slow = slice(3, 27)  # the carry: smoothed (noise well below the raw 3 mm per axis)
+    err = lambda X: np.sqrt(np.mean((X[slow] - P[slow]) ** 2))  # noqa: E731
+    assert err(adapt.T_be[:, :3, 3]) < 0.7 * err(T[:, :3, 3])
+
+
 def _fk_request(robot, n, rng):
     """FK of a smooth joint path that stays in limits and clear of self-collision."""
     from pipeline.planning.stage2 import TrajectoryProblem
@@ -373,13 +405,29 @@ def test_plan_base_falls_back_on_another_torso_height():
     from pipeline.planning import plan_base
 
     T = hand_like_reference(20)
-    T[:, 2, 3] += 0.5  # 1.25-1.4 m up: out of reach with the torso down
+    T[:, 2, 3] += 0.55  # 1.3-1.45 m up: out of reach with the torso down
     req = PlanRequest.build(T, torso_lift=0.0)
     with pytest.raises(NoSolutionFound) as ei:
         plan(req, "hrt1", fixed_base=False)
     assert ei.value.status == "unreachable"
     res = plan_base(req)
     assert res.torso_lift > 0.05 and res.stage2.status.value == "success"
+    assert res.metrics.frac_within >= 0.9
+
+
+def test_plan_base_tries_other_torso_heights_when_the_plan_gives_way():
+    """At 1.25-1.4 m with the torso down a base pose reaches every waypoint, but Stage II only
+    by giving way (0.1 rad); a higher torso tracks the reference."""
+    from pipeline.planning import plan_base
+    from pipeline.planning.planner import gives_way
+
+    T = hand_like_reference(20)
+    T[:, 2, 3] += 0.5
+    req = PlanRequest.build(T, torso_lift=0.0)
+    low = plan(req, "hrt1", fixed_base=False)
+    assert gives_way(low)
+    res = plan_base(req)
+    assert res.torso_lift > 0.05 and not gives_way(res), res.metrics
     with pytest.raises(NoSolutionFound, match="torso heights tried"):
         T_far = T.copy()
         T_far[:, 2, 3] += 1.5  # 3 m up: nothing reaches it

@@ -54,6 +54,8 @@ class RefineConfig:
     smooth_window: int = 4  # [poses] half window of local-cubic smoothing (ours, on: it halves
     #                         the noise at < 1 mm bias on hand-like paths, see hrt1 bench plan); 0 = off
     smooth_order: int = 3  # [-] polynomial order of the smoother
+    smooth_adapt_gamma: float = 1.5  # [-] ours: γ of the per-pose window choice (ICI, refine._smooth);
+    #                                    0 = the fixed smooth_window everywhere
     smooth_min_noise_m: float = 0.002  # [m] ours: smooth only a reference whose robust scatter
     #                                    about its local models is at least this (refine: a
     #                                    clean one only gets the smoother's bias)
@@ -65,7 +67,7 @@ class RefineConfig:
             raise InputError("RefineConfig.smooth_window must be 0 or give more points than smooth_order")
         for n in ("outlier_k", "outlier_min_m", "outlier_min_rad"):
             _positive(f"RefineConfig.{n}", getattr(self, n))
-        for n in ("dup_m", "dup_rad", "smooth_min_noise_m"):
+        for n in ("dup_m", "dup_rad", "smooth_min_noise_m", "smooth_adapt_gamma"):
             _positive(f"RefineConfig.{n}", getattr(self, n), allow_zero=True)
 
 

@@ -239,29 +239,52 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
 TORSO_CANDIDATES: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.38)
 
 
+#: a plan "gives way" when a waypoint is further than this from its reference (ours; the
+#: e2e benchmark's base re-placement uses the same figures)
+GIVE_WAY_M = 0.01
+GIVE_WAY_RAD = 0.1
+
+
+def gives_way(p: Plan) -> bool:
+    """Whether Stage II reaches its reference only by deviating (GIVE_WAY_M / GIVE_WAY_RAD)."""
+    return bool(p.metrics.max_trans > GIVE_WAY_M or p.metrics.max_rot > GIVE_WAY_RAD)
+
+
 def plan_base(request: PlanRequest, method: str = "hrt1", config: PlanConfig | None = None,
               torso_candidates: tuple[float, ...] = TORSO_CANDIDATES) -> Plan:
     """Stage I + II with the base free (:func:`plan`), and the torso too when needed (ours; the
     paper keeps the torso where it is): when no base pose reaches every waypoint at the
-    request's torso height, the other heights are tried, nearest first, and the plan says which
-    one it used (``Plan.torso_lift``: raise or lower the torso to it before Stage II). A reference
-    held high with a top-down grasp can need a lower torso (the arm bends down from the shoulder)."""
-    try:
-        return plan(request, method=method, fixed_base=False, config=config)
-    except NoSolutionFound as exc:
-        if exc.status != PlanStatus.UNREACHABLE.value:
-            raise
-        first = exc
-    tried = [round(float(request.torso_lift), 3)]
-    for torso in sorted(torso_candidates, key=lambda t: abs(t - request.torso_lift)):
-        if abs(torso - request.torso_lift) < 0.02:
-            continue
-        tried.append(torso)
+    request's torso height, or Stage II reaches them only by giving way (:func:`gives_way`),
+    the other heights are tried, nearest first, until one plans without giving way; else the
+    closest plan is kept (the fraction of waypoints within 1 cm / 0.05 rad, then the largest
+    deviation). The plan says which height it used (``Plan.torso_lift``: raise or lower the
+    torso to it before Stage II). A reference held high with a top-down grasp can need a lower
+    torso (the arm bends down from the shoulder), one held high and level a higher one."""
+    def closeness(p: Plan) -> tuple:
+        return (p.metrics.frac_within, -max(p.metrics.max_trans / GIVE_WAY_M, p.metrics.max_rot / GIVE_WAY_RAD))
+
+    best: Plan | None = None
+    first: NoSolutionFound | None = None
+    tried = []
+    others = sorted((t for t in torso_candidates if abs(t - request.torso_lift) >= 0.02),
+                    key=lambda t: abs(t - request.torso_lift))
+    for torso in [float(request.torso_lift), *others]:
+        tried.append(round(torso, 3))
         try:
-            return plan(replace(request, torso_lift=float(torso)), method=method, fixed_base=False,
-                        config=config)
+            p = plan(replace(request, torso_lift=torso) if torso != request.torso_lift else request,
+                     method=method, fixed_base=False, config=config)
         except NoSolutionFound as exc:
             if exc.status != PlanStatus.UNREACHABLE.value:
                 raise
+            first = first or exc
+            continue
+        if not gives_way(p):
+            return p
+        if best is None or closeness(p) > closeness(best):
+            best = p
+    if best is not None:
+        log.info("plan_base: every torso height gives way; kept %.2f m (%.0f %% of the waypoints within "
+                 "1 cm / 0.05 rad)", best.torso_lift, 100 * best.metrics.frac_within)
+        return best
     raise NoSolutionFound(f"{first} (torso heights tried: {', '.join(f'{t:.2f}' for t in tried)} m)",
                           status=first.status, details=first.details)

@@ -76,15 +76,18 @@ def _so3_log(R: np.ndarray) -> np.ndarray:
     return w
 
 
-def _wpoly_at0(xs: np.ndarray, Y: np.ndarray, m: np.ndarray, deg: int) -> np.ndarray:
+def _wpoly_at0(xs: np.ndarray, Y: np.ndarray, m: np.ndarray, deg: int, variance: bool = False):
     """Batched weighted least-squares polynomials Y(x) evaluated at x = 0.
 
     ``xs`` (K, w) abscissae relative to the evaluation point, ``Y`` (K, w, d), ``m`` (K, w)
-    0/1 weights; row k gets the degree min(deg, count_k − 1) (NaN for an empty row).
+    0/1 weights; row k gets the degree min(deg, count_k − 1) (NaN for an empty row). With
+    ``variance`` also (K,): the variance of each estimate relative to one sample's,
+    e₀ᵀ (VᵀMV)⁻¹ e₀ (1 for a row that is its own single sample).
     """
     K, _, d = Y.shape
     cnt = m.sum(axis=1).astype(int)
     out = np.full((K, d), np.nan)
+    var = np.full(K, np.nan)
     # the abscissae scaled per row (the value at 0 does not depend on the scale; conditioning)
     sc = np.maximum(np.max(np.abs(xs) * m, axis=1, keepdims=True), 1.0)
     xs = xs / sc
@@ -98,7 +101,9 @@ def _wpoly_at0(xs: np.ndarray, Y: np.ndarray, m: np.ndarray, deg: int) -> np.nda
         A = np.swapaxes(Vw, 1, 2) @ V
         coef = np.linalg.solve(A, np.swapaxes(Vw, 1, 2) @ Y[rows])
         out[rows] = coef[:, 0]
-    return out
+        if variance:
+            var[rows] = np.linalg.inv(A)[:, 0, 0]  # e₀ᵀA⁻¹e₀: the x scaling leaves it
+    return (out, var) if variance else out
 
 
 def _windows(K: int, w: int, self_too: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -214,7 +219,7 @@ def refine_reference(T_be, grasp_index: int | None = None, release_index: int | 
         noise = float(1.4826 * np.median(dp[idx]))
     smoothed = bool(cfg.smooth_window > 0 and len(idx) > cfg.smooth_order + 1 and noise >= cfg.smooth_min_noise_m)
     if smoothed:
-        T_out = _smooth(T_out, x[idx], cfg.smooth_window, cfg.smooth_order)
+        T_out = _smooth(T_out, x[idx], cfg.smooth_window, cfg.smooth_order, cfg.smooth_adapt_gamma)
     if dropped:
         log.info("refine: kept %d of %d poses (%d dropped)", len(idx), n, len(dropped))
     return RefineResult(T_be=T_out, kept_indices=idx,
@@ -222,18 +227,48 @@ def refine_reference(T_be, grasp_index: int | None = None, release_index: int | 
                         noise_m=noise, smoothed=smoothed)
 
 
-def _smooth(T: np.ndarray, x: np.ndarray, w: int, order: int) -> np.ndarray:
-    """Local polynomial (Savitzky–Golay) smoothing over ±w poses of positions and of rotation
-    vectors about each pose, polynomials of degree ≤ ``order`` in the frame time ``x``."""
-    K = len(T)
-    J, valid, _ = _windows(K, w, self_too=True)
+def _smooth_at(T: np.ndarray, x: np.ndarray, w: int, order: int):
+    """Positions, rotation vectors about each pose, and the estimates' relative variance of the
+    local polynomial fit over ±w poses (degree ≤ ``order`` in the frame time ``x``)."""
+    J, valid, _ = _windows(len(T), w, self_too=True)
     xs = x[J] - x[:, None]
     m = valid.astype(np.float64)
-    p = _wpoly_at0(xs, T[J, :3, 3], m, order)
-    Ra = T[:, :3, :3]
-    rv = _so3_log(np.swapaxes(Ra, -1, -2)[:, None] @ T[J, :3, :3])
-    r = _wpoly_at0(xs, rv, m, order)
+    p, var = _wpoly_at0(xs, T[J, :3, 3], m, order, variance=True)
+    rv = _so3_log(np.swapaxes(T[:, :3, :3], -1, -2)[:, None] @ T[J, :3, :3])
+    return p, _wpoly_at0(xs, rv, m, order), var
+
+
+def _smooth(T: np.ndarray, x: np.ndarray, w: int, order: int, gamma: float = 0.0) -> np.ndarray:
+    """Local polynomial (Savitzky–Golay) smoothing over ±w poses of positions and of rotation
+    vectors about each pose, polynomials of degree ≤ ``order`` in the frame time ``x``.
+
+    ``gamma`` > 0: each pose's half window is chosen by the intersection of confidence
+    intervals (ICI, Katkovnik 1999) over 0 (as measured), ⌈w/2⌉ and w: the widest whose interval
+    p̂_h ± γ·sqrt(v_h)·σ_n still overlaps those of all narrower ones, per axis, with σ_n the
+    positions' noise from the median absolute second difference (variance 6σ_n² for white
+    noise). A fixed ±4-pose cubic erases a wipe's strokes of 2-3 frames each; the adaptive
+    one keeps them and smooths where the hand moves slowly (as the hand track's smoother,
+    :func:`pipeline.hands.temporal._smooth_runs`)."""
+    K = len(T)
+    p, r, var = _smooth_at(T, x, w, order)
+    if gamma > 0 and K >= 5:
+        half = max(1, (w + 1) // 2)
+        p2, r2, v2 = _smooth_at(T, x, half, order) if half < w else (p, r, var)
+        P = T[:, :3, 3]
+        d2 = P[2:] - 2.0 * P[1:-1] + P[:-2]
+        noise = np.maximum(1.4826 * np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) / np.sqrt(6.0), 1e-5)
+        scales = [(P, np.zeros((K, 3)), np.ones(K)), (p2, r2, v2), (p, r, var)]
+        lo, hi = np.full((K, 3), -np.inf), np.full((K, 3), np.inf)
+        pick = np.zeros(K, dtype=int)
+        alive = np.ones(K, dtype=bool)
+        for h, (ph, _, vh) in enumerate(scales):
+            hw = gamma * np.sqrt(vh)[:, None] * noise
+            lo, hi = np.maximum(lo, ph - hw), np.minimum(hi, ph + hw)
+            alive &= np.all(lo <= hi, axis=1)
+            pick[alive] = h
+        p = np.choose(pick[:, None], [s[0] for s in scales])
+        r = np.choose(pick[:, None], [s[1] for s in scales])
     out = T.copy()
-    out[:, :3, :3] = Ra @ so3_exp(r)
+    out[:, :3, :3] = T[:, :3, :3] @ so3_exp(r)
     out[:, :3, 3] = p
     return out
