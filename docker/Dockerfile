@@ -13,6 +13,13 @@ COPY server ./server
 COPY robot_bridge ./robot_bridge
 COPY webui ./webui
 RUN pip install --no-cache-dir .
+# the default hand landmarker, installed as .ci/setup does: mediapipe 0.10.21 (the last wheel with
+# its model files) without its declared deps (numpy<2, opencv-contrib would replace the project's),
+# then the two it needs at run time; the check fails the build when the model files are missing
+COPY .ci/requirements-extra.txt /tmp/requirements-extra.txt
+RUN pip install --no-cache-dir --no-deps mediapipe==0.10.21 \
+    && pip install --no-cache-dir -r /tmp/requirements-extra.txt \
+    && python -c "from pipeline.hands.mediapipe_backend import model_bundle; model_bundle()"
 # the operator console: bound to all interfaces inside the container, so the token is required
 # everywhere (it is printed once and kept in /data/token); 8000 = web + API, 8080 = 3D view
 VOLUME /data
