@@ -138,3 +138,25 @@ def test_gripper_pieces_cut_at_the_switches():
     assert not gripper_pieces(np.zeros((2, 7)), [False, True])[0].moves
     with pytest.raises(InputError):
         gripper_pieces(Q, closed[:-1])
+
+
+def test_the_second_look_aims_where_the_first_saw_the_objects_moved_by_odometry():
+    """The head is pointed at the segmented objects' centre from the last look, carried into the
+    new base frame by the drive's odometry (the robot's belief), not at the simulator's truth."""
+    from pipeline.e2e.perception import Look, object_centre_b
+    from pipeline.e2e.trial import _aim_after_drive
+
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    depth = np.full((480, 640), 1.5)
+    mask = np.zeros((480, 640), bool)
+    mask[230:251, 310:331] = True  # around the principal point: 1.5 m straight ahead of the camera
+    T_bc = make_T(np.array([[0, 0, 1.0], [-1, 0, 0], [0, -1, 0]]), [0.1, 0.0, 1.1])  # optical z -> base x
+    c = object_centre_b(depth, K, T_bc, mask)
+    np.testing.assert_allclose(c, [1.6, 0.0, 1.1], atol=0.005)
+    assert object_centre_b(depth, K, T_bc, np.zeros_like(mask)) is None
+    lk = Look(None, T_bc, {}, {}, np.zeros((0, 3)), {}, None, {"a": c, "b": c + [0.0, 0.2, 0.0]})
+    T_new_old = planar_T(-0.5, 0.1, 0.3)
+    aim = _aim_after_drive(lk, T_new_old)
+    mid = np.array([1.6, 0.1, 1.13])
+    np.testing.assert_allclose(aim, T_new_old[:3, :3] @ mid + T_new_old[:3, 3], atol=0.005)
+    assert _aim_after_drive(Look(None, T_bc, {}, {}, np.zeros((0, 3)), {}), T_new_old) is None

@@ -32,6 +32,8 @@ class Look:
     points_b: np.ndarray  # (P, 3) obstacles in base_link
     seconds: dict[str, float]
     target_b: np.ndarray | None = None  # (Q, 3) the secondary object's points among them
+    centres_b: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # (3,) per object: the
+    #   median of its segmented depth points in base_link (where the next look points the head)
 
     @property
     def flagged(self) -> list[str]:
@@ -92,7 +94,19 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
     points = scene_points_b(live.depth_m(0), live.K, T_bc, m)
     target = (scene_points_b(live.depth_m(0), live.K, T_bc, ~live.mask(names[1], 0).astype(bool))
               if len(names) > 1 else None)
-    return Look(Path(folder), T_bc, poses, errors, points, seconds, target)
+    centres = {n: c for n in names if (c := object_centre_b(live.depth_m(0), live.K, T_bc, live.mask(n, 0)))
+               is not None}
+    return Look(Path(folder), T_bc, poses, errors, points, seconds, target, centres)
+
+
+def object_centre_b(depth_m: np.ndarray, K: np.ndarray, T_bc: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+    """The median of an object's masked depth points, in base_link (None without any)."""
+    v, u = np.nonzero(np.asarray(mask, dtype=bool) & (np.asarray(depth_m) > 0))
+    if len(u) == 0:
+        return None
+    z = np.asarray(depth_m, dtype=np.float64)[v, u]
+    p_c = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    return np.median(p_c, axis=0) @ np.asarray(T_bc)[:3, :3].T + np.asarray(T_bc)[:3, 3]
 
 
 CHAIN_RATIO = 0.9  # ours

@@ -56,9 +56,10 @@ class TrialStop(Exception):
 
 
 def _look(prep: PreparedDemo, demo: DemoFrames, sim, folder: Path, cfg: E2EConfig, noise_seed: int,
-          stage: str, flag_stops: bool = True, chain_from: Look | None = None) -> Look:
+          stage: str, flag_stops: bool = True, chain_from: Look | None = None,
+          aim_b: np.ndarray | None = None) -> Look:
     acfg = AlignConfig(demo_frames=cfg.align_demo_frames, live_frames=cfg.live_frames)
-    folder, _, masks0 = capture(prep.plan, sim, folder, cfg.live_frames, noise_seed)
+    folder, _, masks0 = capture(prep.plan, sim, folder, cfg.live_frames, noise_seed, aim_b)
     lk = look(demo, folder, prep.names, masks0, acfg, chain_from)
     if lk.errors:
         name, why = next(iter(lk.errors.items()))
@@ -112,11 +113,22 @@ def _drive(clock: SimClock, p1, torso: float, cfg: E2EConfig, row: dict, stage: 
     return dr, _set_torso(clock, p1, torso, row)
 
 
+def _aim_after_drive(last: Look, T_new_old: np.ndarray) -> np.ndarray | None:
+    """Where the next look points the head, in the new base frame: the mean of the last look's
+    object centres (3 cm up), moved by the drive's odometry (the robot's belief, not the truth)."""
+    if not last.centres_b:
+        return None
+    c = np.mean(list(last.centres_b.values()), axis=0) + np.array([0.0, 0.0, 0.03])
+    return T_new_old[:3, :3] @ c + T_new_old[:3, 3]
+
+
 def _look_again(prep: PreparedDemo, demo: DemoFrames, sim, workdir: Path, cfg: E2EConfig, seed: int, k: int,
-                first: Look):
-    """The closed loop's look number ``k`` + 2 (chained through the ``first`` look where needed) and the
-    reference rebuilt from it: (look, (T_be, grasp row, release row, frames))."""
-    lk = _look(prep, demo, sim, workdir / f"look{1 + k}", cfg, seed * 10 + 2 + k, "look_again", chain_from=first)
+                first: Look, last: Look, T_new_old: np.ndarray):
+    """The closed loop's look number ``k`` + 2 (chained through the ``first`` look where needed), the
+    head pointed where the ``last`` look saw the objects, moved by odometry, and the reference
+    rebuilt from it: (look, (T_be, grasp row, release row, frames))."""
+    lk = _look(prep, demo, sim, workdir / f"look{1 + k}", cfg, seed * 10 + 2 + k, "look_again", chain_from=first,
+               aim_b=_aim_after_drive(last, T_new_old))
     return lk, hrt1_reference(prep, lk)
 
 
@@ -190,7 +202,8 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
         if method == "hrt1":
             stage = "look_again"
             row["base_retries"] = 0
-            lk2, (T_be2, gi, ri, frames) = _look_again(prep, demo, sim, workdir, cfg, placement.seed, 0, lk)
+            lk2, (T_be2, gi, ri, frames) = _look_again(prep, demo, sim, workdir, cfg, placement.seed, 0, lk, lk,
+                                                       dr.T_new_old)
             sec["segment2"], sec["align2"] = lk2.seconds["segment"], lk2.seconds["align"]
             row["chained"] = [n for n, p in lk2.poses.items() if p.stats.get("chained")]
             points2, target2 = lk2.points_b, lk2.target_b
@@ -235,7 +248,7 @@ def run_trial(prep: PreparedDemo, demo: DemoFrames, placement: Placement, method
                                                           (invert(T_wb_then) @ sim.T_wb())[:2, 3]))})
             stage = "look_again"
             lk2, (T_be2, gi, ri, frames) = _look_again(prep, demo, sim, workdir, cfg, placement.seed,
-                                                       row["base_retries"], lk)
+                                                       row["base_retries"], lk, lk2, dr.T_new_old)
             sec["align2"] += lk2.seconds["align"]
             sec["stage1"] += float(p1.seconds.get("stage1", 0.0))
             points2, target2 = lk2.points_b, lk2.target_b

@@ -77,15 +77,21 @@ def make_sim(plan, placement: Placement, odom_noise: float, odom_seed: int, cont
     return sim
 
 
-def look_at_objects(sim, names) -> tuple[float, float, np.ndarray]:
-    """Point the simulated head at the objects' mean (3 cm up): sets pan/tilt, returns (pan, tilt, T_bc)."""
+def look_at_objects(sim, names, aim_b: np.ndarray | None = None) -> tuple[float, float, np.ndarray]:
+    """Point the simulated head: at ``aim_b`` (base_link, where the robot believes the objects
+    are: the last look's estimate moved by odometry) or, without it, at the objects' true mean
+    3 cm up (the first look: the operator points the head at the table). Sets pan/tilt,
+    returns (pan, tilt, T_bc)."""
     from ..synth import camera as cam
     from ..synth.generate import get_robot
 
     robot, _, _ = get_robot()
-    T_bw = invert(sim.T_wb())
-    look_w = np.mean([sim.world.objects[n].T_wo[:3, 3] for n in names], axis=0) + np.array([0.0, 0.0, 0.03])
-    look_b = T_bw[:3, :3] @ look_w + T_bw[:3, 3]
+    if aim_b is not None:
+        look_b = np.asarray(aim_b, dtype=np.float64)
+    else:
+        T_bw = invert(sim.T_wb())
+        look_w = np.mean([sim.world.objects[n].T_wo[:3, 3] for n in names], axis=0) + np.array([0.0, 0.0, 0.03])
+        look_b = T_bw[:3, :3] @ look_w + T_bw[:3, 3]
     torso = float(sim.q[sim._col[sim.model.torso_joint]])
     pan, tilt, T_bc = cam.point_head_at(robot, torso, look_b)
     sim.q[sim._col["head_pan_joint"]] = pan
@@ -93,8 +99,10 @@ def look_at_objects(sim, names) -> tuple[float, float, np.ndarray]:
     return pan, tilt, T_bc
 
 
-def capture(plan, sim, out: Path, frames: int, noise_seed: int) -> tuple[Path, np.ndarray, dict[str, np.ndarray]]:
-    """Render ``frames`` live frames from the robot's true pose into ``out`` (a demo-layout folder).
+def capture(plan, sim, out: Path, frames: int, noise_seed: int,
+            aim_b: np.ndarray | None = None) -> tuple[Path, np.ndarray, dict[str, np.ndarray]]:
+    """Render ``frames`` live frames from the robot's true pose into ``out`` (a demo-layout folder),
+    the head pointed as :func:`look_at_objects` (``aim_b``) says.
 
     Returns (folder, T_bc used, true visible masks of frame 0 by object: for the operator's prompt
     boxes only; the pipeline segments the frames itself).
@@ -103,7 +111,7 @@ def capture(plan, sim, out: Path, frames: int, noise_seed: int) -> tuple[Path, n
     from ..synth.generate import SceneRenderer, _background
 
     names = [o.name for o in plan.objects]
-    _, _, T_bc = look_at_objects(sim, names)
+    _, _, T_bc = look_at_objects(sim, names, aim_b)
     T_wb = sim.T_wb()
     prims = _background() + plan.table.primitives()
     for o in plan.objects:
