@@ -60,7 +60,10 @@ from .spheres import RobotSpheres
 
 log = logging.getLogger(__name__)
 LEAD_IN_SAMPLES = 16  # configurations checked along the move from q_start to the standoff
-LEAD_IN_NODES = 20  # configurations of the planned lead-in (ends included)
+LEAD_IN_NODES = 20  # configurations of the planned lead-in (ends included), at least
+LEAD_IN_STEP = 0.08  # [rad] ... and enough that no joint moves more than this between two: the
+#                      collision cost sees only the nodes, and an elbow swinging 3 rad in 19
+#                      steps cut 6 cm into the table between clear nodes
 
 
 @dataclass
@@ -630,6 +633,7 @@ def solve_lead_in(kin: ArmKinematics, goal: GoalModel, q_from: np.ndarray, q_to:
     acceptable when it gets no deeper than where it starts (the plan's checks)."""
     cfg = cfg or Stage2Config()
     q_from, q_to = (np.asarray(q, dtype=np.float64) for q in (q_from, q_to))
+    nodes = max(int(nodes), int(np.ceil(np.max(np.abs(q_to - q_from)) / LEAD_IN_STEP)) + 1)
     Q = np.linspace(q_from, q_to, nodes)
     line = np.linspace(q_from, q_to, LEAD_IN_SAMPLES)
     if spheres is None:
@@ -663,15 +667,24 @@ def solve_lead_in(kin: ArmKinematics, goal: GoalModel, q_from: np.ndarray, q_to:
 
 
 def _lead_in_starts(q_from: np.ndarray, q_to: np.ndarray, nodes: int, lower: np.ndarray):
-    """Initial lead-in paths, tried in turn: the straight joint-space line, then two through a
-    point halfway with the shoulder raised by 0.4 and 0.8 rad (Fetch's shoulder_lift is joint 1,
-    negative up: over the table rather than through it; ours)."""
+    """Initial lead-in paths, tried in turn: the straight joint-space line; two through a point
+    halfway with the shoulder raised by 0.4 and 0.8 rad (Fetch's shoulder_lift is joint 1,
+    negative up: over the table rather than through it); then two that raise the shoulder
+    first (0.6, 1.0 rad), move the other joints up there and lower it last: an arm resting low
+    beside the table after the torso went down, whose forearm swings round by ~3 rad, found a
+    clear path only from these (e2e wipe_plate placement 102; ours)."""
     yield np.linspace(q_from, q_to, nodes)
     half = nodes // 2
     for lift in (0.4, 0.8):
         via = 0.5 * (q_from + q_to)
         via[1] = max(min(q_from[1], q_to[1]) - lift, lower[1])
         yield np.vstack([np.linspace(q_from, via, half + 1)[:-1], np.linspace(via, q_to, nodes - half)])
+    third = max(1, nodes // 3)
+    for lift in (0.6, 1.0):
+        a, b = q_from.copy(), q_to.copy()
+        a[1] = b[1] = max(min(q_from[1], q_to[1]) - lift, lower[1])
+        yield np.vstack([np.linspace(q_from, a, third + 1)[:-1], np.linspace(a, b, nodes - 2 * third + 1)[:-1],
+                         np.linspace(b, q_to, third)])
 
 
 def _densify(Q: np.ndarray, per_segment: int) -> np.ndarray:
