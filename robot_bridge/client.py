@@ -249,9 +249,12 @@ class ZenohRobot(Robot):
         now is not refused for want of one)."""
         with self._cond:
             return self._cond.wait_for(
-                lambda: self._status is not None and (not self.send_heartbeat or self.session_id in
-                                                      self._status.values.get("consoles", "").split(",")),
-                timeout)
+                lambda: self._status is not None and (not self.send_heartbeat or self._listed()), timeout)
+
+    def _listed(self) -> bool:
+        """Whether the last robot status lists this session among its live consoles (call under the lock)."""
+        v = self._status.values if self._status is not None else {}
+        return self.session_id in str(v.get("consoles", "")).split(",")
 
     def list_robots(self, timeout: float = 0.5) -> list[str]:
         """Prefixes of the robot-side agents that answer on this network (their liveliness tokens)."""
@@ -673,8 +676,7 @@ class ZenohRobot(Robot):
         """Wait up to ``grace`` [s] for the robot's status to list this session among its live
         consoles again; an e-stop or a silent robot ends the wait. The last status."""
         def done() -> bool:
-            v = self._status.values if self._status is not None else {}
-            return v.get("estop") == "true" or self.session_id in str(v.get("consoles", "")).split(",")
+            return self._listed() or (self._status is not None and self._status.values.get("estop") == "true")
 
         with self._cond:
             self._cond.wait_for(done, grace)

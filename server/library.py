@@ -168,11 +168,11 @@ class Library:
     def image(self, name: str, index: int, kind: str) -> bytes:
         if kind not in IMAGE_KINDS:
             raise LibraryError(f"image kind {kind!r} unknown; use one of {', '.join(IMAGE_KINDS)}", 404)
-        hit = self.cached_image(name, index, kind)
-        if hit is not None:
-            return hit
         p = self.path(name)
         key = (name, index, kind, self._stamp(p))
+        hit = self._images.get(key)
+        if hit is not None:
+            return hit
         demo = open_demo(p, check="structure")
         if not 0 <= index < demo.num_frames:
             raise LibraryError(f"frame {index} out of range: demo {name!r} has frames 0..{demo.num_frames - 1}", 404)

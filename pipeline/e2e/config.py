@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 
 from ..errors import InputError
+from ..planning.planner import GIVE_WAY_M, GIVE_WAY_RAD
 
 # the paper's task kinds that the synthetic scenes carry (pipeline.synth.tasks)
 PAPER_TASKS: tuple[str, ...] = ("move_box", "box_on_plate", "toy_in_bin", "bottle_on_shelf",
@@ -53,8 +54,8 @@ class E2EConfig:
     base_retries: int = 2  # ours: times the closed loop may place the base again when the second look's
     #                        reference is out of reach from where the base stopped, or reached only by
     #                        giving way by more than:
-    replace_max_trans: float = 0.01  # [m] ours: the plan's largest position deviation from its reference
-    replace_max_rot: float = 0.1  # [rad] ours: and the largest rotation deviation
+    replace_max_trans: float = GIVE_WAY_M  # [m] ours: the plan's largest position deviation from its reference
+    replace_max_rot: float = GIVE_WAY_RAD  # [rad] ours: and the largest rotation deviation
     first_look_base_only: bool = True  # ours: the closed loop's first look places only the base (its flags
     #                                    are recorded; the second look's flags stop the trial)
     flag_stops: bool = True  # a flagged alignment is a stop (the operator would check it)

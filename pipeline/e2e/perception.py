@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..align import AlignConfig, AlignmentError, FeatureEstimator, RelativePose
+from ..align.features import backproject
 from ..align.io import load_object_frames, select_demo_frames, select_live_frames
 from ..demo_store import open_demo
 from ..objects.types import Prompt, mask_box
@@ -104,8 +105,8 @@ def object_centre_b(depth_m: np.ndarray, K: np.ndarray, T_bc: np.ndarray, mask: 
     v, u = np.nonzero(np.asarray(mask, dtype=bool) & (np.asarray(depth_m) > 0))
     if len(u) == 0:
         return None
-    z = np.asarray(depth_m, dtype=np.float64)[v, u]
-    p_c = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    p_c = backproject(np.asarray(K, dtype=np.float64), np.stack([u, v], 1).astype(np.float64),
+                      np.asarray(depth_m, dtype=np.float64)[v, u])
     return np.median(p_c, axis=0) @ np.asarray(T_bc)[:3, :3].T + np.asarray(T_bc)[:3, 3]
 
 
