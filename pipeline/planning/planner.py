@@ -256,14 +256,17 @@ def plan_base(request: PlanRequest, method: str = "hrt1", config: PlanConfig | N
     paper keeps the torso where it is): when no base pose reaches every waypoint at the
     request's torso height, or Stage II reaches them only by giving way (:func:`gives_way`),
     the other heights are tried, nearest first, until one plans without giving way; else the
-    closest plan is kept (the fraction of waypoints within 1 cm / 0.05 rad, then the largest
-    deviation). The plan says which height it used (``Plan.torso_lift``: raise or lower the
+    plan at the request's own height is kept when it has one (a torso move that does not remove
+    the give-way is not worth it: the console's sample then drove with the torso at 0.1 m and its
+    grasp ended at the edge of reach), or else the closest (the fraction of waypoints within
+    1 cm / 0.05 rad, then the largest deviation). The plan says which height it used (``Plan.torso_lift``: raise or lower the
     torso to it before Stage II). A reference held high with a top-down grasp can need a lower
     torso (the arm bends down from the shoulder), one held high and level a higher one."""
     def closeness(p: Plan) -> tuple:
         return (p.metrics.frac_within, -max(p.metrics.max_trans / GIVE_WAY_M, p.metrics.max_rot / GIVE_WAY_RAD))
 
     best: Plan | None = None
+    own: Plan | None = None
     first: NoSolutionFound | None = None
     tried = []
     others = sorted((t for t in torso_candidates if abs(t - request.torso_lift) >= 0.02),
@@ -280,8 +283,12 @@ def plan_base(request: PlanRequest, method: str = "hrt1", config: PlanConfig | N
             continue
         if not gives_way(p):
             return p
-        if best is None or closeness(p) > closeness(best):
+        if torso == request.torso_lift:
+            own = p
+        elif best is None or closeness(p) > closeness(best):
             best = p
+    if own is not None:
+        return own
     if best is not None:
         log.info("plan_base: every torso height gives way; kept %.2f m (%.0f %% of the waypoints within "
                  "1 cm / 0.05 rad)", best.torso_lift, 100 * best.metrics.frac_within)
