@@ -432,3 +432,26 @@ def test_plan_base_tries_other_torso_heights_when_the_plan_gives_way():
         T_far = T.copy()
         T_far[:, 2, 3] += 1.5  # 3 m up: nothing reaches it
         plan_base(PlanRequest.build(T_far, torso_lift=0.0))
+
+
+def test_plan_base_keeps_its_own_plan_when_another_torso_height_collides(monkeypatch):
+    """A plan that gives way at the request's height is kept when a higher torso's Stage II fails
+    on a collision (e2e ring_on_hook: that failure used to end plan_base)."""
+    from pipeline.planning import planner
+    from pipeline.planning.planner import gives_way
+
+    real = planner.plan
+    tried = []
+
+    def plan_or_collide(request, method="hrt1", fixed_base=False, config=None):
+        tried.append(round(float(request.torso_lift), 2))
+        if request.torso_lift > 0.05:  # fault injection: every other height collides
+            raise NoSolutionFound("Stage II: no plan: the arm collides", status="collision")
+        return real(request, method=method, fixed_base=fixed_base, config=config)
+
+    monkeypatch.setattr(planner, "plan", plan_or_collide)
+    T = hand_like_reference(20)
+    T[:, 2, 3] += 0.5  # gives way with the torso down (previous test)
+    res = planner.plan_base(PlanRequest.build(T, torso_lift=0.0))
+    assert res.torso_lift == 0.0 and gives_way(res)
+    assert len(tried) == len(planner.TORSO_CANDIDATES)  # every other height was tried

@@ -277,7 +277,9 @@ def plan_base(request: PlanRequest, method: str = "hrt1", config: PlanConfig | N
             p = plan(replace(request, torso_lift=torso) if torso != request.torso_lift else request,
                      method=method, fixed_base=False, config=config)
         except NoSolutionFound as exc:
-            if exc.status != PlanStatus.UNREACHABLE.value:
+            # the request's own height is tried for reach only; another height may fail any way
+            # (its Stage II colliding must not discard a plan already found at the own height)
+            if torso == request.torso_lift and exc.status != PlanStatus.UNREACHABLE.value:
                 raise
             first = first or exc
             continue
