@@ -160,3 +160,34 @@ def test_the_second_look_aims_where_the_first_saw_the_objects_moved_by_odometry(
     mid = np.array([1.6, 0.1, 1.13])
     np.testing.assert_allclose(aim, T_new_old[:3, :3] @ mid + T_new_old[:3, 3], atol=0.005)
     assert _aim_after_drive(Look(None, T_bc, {}, {}, np.zeros((0, 3)), {}), T_new_old) is None
+
+
+def test_an_object_lost_on_the_second_look_is_placed_through_another_one():
+    """Nothing moved between two looks: a box good in both gives the camera's motion, and the
+    shelf that the features lost is placed through it; the score is the product of the three."""
+    from pipeline.align import RelativePose
+    from pipeline.e2e.perception import Look, chain_by_landmark
+    from pipeline.geometry import pose_error, random_rotation
+
+    rng = np.random.default_rng(3)
+    T_cam = make_T(random_rotation(rng), [0.4, -0.3, 0.2])  # camera before -> now
+    d_box, d_shelf = (make_T(random_rotation(rng), rng.normal(0, 0.3, 3)) for _ in range(2))
+
+    def pose(T, score=0.95, flagged=False, **stats):
+        return RelativePose(T, score, flagged, stats, 0.1, "test")
+
+    before = Look(None, np.eye(4), {"box": pose(d_box, 0.9), "shelf": pose(d_shelf, 0.8)}, {}, np.zeros((0, 3)), {})
+    now = {"box": pose(T_cam @ d_box, 0.95), "shelf": pose(np.eye(4), 0.0, True)}
+    res = chain_by_landmark(before, "shelf", now, flag_below=0.6)
+    dt, dr = pose_error(res.T_delta, T_cam @ d_shelf)
+    assert dt < 1e-9 and dr < 1e-9
+    assert res.score == pytest.approx(0.8 * 0.9 * 0.95) and not res.flagged
+    assert res.stats["chained"] == "landmark:box"
+    # no landmark: a flagged or chained other object, or a shelf that was not good before
+    assert chain_by_landmark(before, "shelf", {**now, "box": pose(T_cam @ d_box, 0.3, True)}, 0.6) is None
+    assert chain_by_landmark(before, "shelf", {**now, "box": pose(T_cam @ d_box, chained="x")}, 0.6) is None
+    before_bad = Look(None, np.eye(4), {**before.poses, "shelf": pose(d_shelf, 0.2, True)}, {}, np.zeros((0, 3)), {})
+    assert chain_by_landmark(before_bad, "shelf", now, 0.6) is None
+    # a weak product is flagged
+    weak = chain_by_landmark(before, "shelf", {**now, "box": pose(T_cam @ d_box, 0.7)}, 0.6)
+    assert weak.flagged and weak.score == pytest.approx(0.8 * 0.9 * 0.7)

@@ -19,6 +19,7 @@ from ..align import AlignConfig, AlignmentError, FeatureEstimator, RelativePose
 from ..align.features import backproject
 from ..align.io import load_object_frames, select_demo_frames, select_live_frames
 from ..demo_store import open_demo
+from ..geometry import invert
 from ..objects.types import Prompt, mask_box
 from ..scene_cloud import scene_points_b
 from ..understand import UnderstandConfig, understand
@@ -70,7 +71,9 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
     whose direct alignment fails or is flagged is then aligned to that look's frames instead,
     which are seen from nearly the same place (the base moved < 1 m), and the two are chained:
     ΔT_demo→now = ΔT_before→now · ΔT_demo→before; its score is the product of the two (the
-    chance that both are right, as if independent), flagged below the same threshold."""
+    chance that both are right, as if independent), flagged below the same threshold. An object
+    that still fails is placed through another object that is good in both looks
+    (:func:`chain_by_landmark`)."""
     seconds = {"segment": segment(folder, true_masks0)}
     live = open_demo(folder, check="structure")
     lidx = select_live_frames(live, config.live_frames)
@@ -90,6 +93,13 @@ def look(demo: DemoFrames, folder: Path, names: list[str], true_masks0: dict[str
             if chained is not None:
                 poses[n] = chained
                 errors.pop(n, None)
+    if chain_from is not None:
+        for n in names:
+            if n in errors or poses[n].flagged:
+                by_landmark = chain_by_landmark(chain_from, n, poses, config.score.flag_below)
+                if by_landmark is not None:
+                    poses[n] = by_landmark
+                    errors.pop(n, None)
     seconds["align"] = time.perf_counter() - t0
     m = live.mask(names[0], 0)
     points = scene_points_b(live.depth_m(0), live.K, T_bc, m)
@@ -111,6 +121,36 @@ def object_centre_b(depth_m: np.ndarray, K: np.ndarray, T_bc: np.ndarray, mask: 
 
 
 CHAIN_RATIO = 0.9  # ours
+
+
+def chain_by_landmark(before: Look, name: str, poses: dict[str, RelativePose],
+                      flag_below: float) -> RelativePose | None:
+    """ΔT of ``name`` through another object ``m`` that is good in this look and in ``before``;
+    None without one.
+
+    Nothing has moved between the two looks (the robot has only driven), so ``m``'s two poses
+    give the camera's motion, ``T_c_now c_before = ΔT_m,now · ΔT_m,before⁻¹``, and
+    ``ΔT_name,now = T_c_now c_before · ΔT_name,before``; the score is the product of the three
+    scores (the chance that all are right, as if independent), the best landmark's kept. For a
+    close-up after a long drive the feature views share too little and odometry drifts by
+    centimetres (e2e box_from_shelf p102: the shelf from 4 distinct features, 15 cm of odometry
+    error; the box aligned directly)."""
+    p0 = before.poses.get(name)
+    if p0 is None or p0.flagged:
+        return None
+    best = None
+    for m, pm in poses.items():
+        qm = before.poses.get(m)
+        if m == name or pm.flagged or qm is None or qm.flagged or pm.stats.get("chained"):
+            continue
+        score = float(p0.score * pm.score * qm.score)
+        if best is None or score > best.score:
+            T_cam = pm.T_delta @ invert(qm.T_delta)
+            best = RelativePose(T_cam @ p0.T_delta, score, bool(score < flag_below),
+                                {"chained": f"landmark:{m}", "score_before": float(p0.score),
+                                 "landmark_scores": [float(qm.score), float(pm.score)]},
+                                p0.time_s, p0.estimator)
+    return best
 
 
 def _chain(before: Look, name: str, live, lidx, config: AlignConfig) -> RelativePose | None:
