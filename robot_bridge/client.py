@@ -175,6 +175,8 @@ class ZenohRobot(Robot):
         self._skews: collections.deque = collections.deque(maxlen=21)
         self._skew = float("nan")  # [s] median robot clock - console clock
         self._cam: dict[str, dict[float, object]] = {k: {} for k in ("rgb", "depth", "info", "pose")}
+        self._pose_pending: set[float] = set()  # complete frames held back for their camera pose
+        self._sends_pose = True
         self._frame: CameraFrame | None = None
         self.frames_received = 0
         self.decode_errors = collections.Counter()
@@ -361,6 +363,21 @@ class ZenohRobot(Robot):
             if info is None:
                 return
             pose = parts["pose"].get(st)
+            if pose is None and self._sends_pose:
+                # Wait for the pose: zenoh delivers each key on its own thread, so it can land after the
+                # images, and the first frame's pose can precede our subscription. Only several frames in a
+                # row without one mean the robot sends none.
+                self._pose_pending.add(st)
+                if len(self._pose_pending) < 3:
+                    return
+                self._sends_pose = False
+            if pose is not None:
+                self._sends_pose = True
+            self._pose_pending.clear()
+            if self._frame is not None and st <= self._frame.stamp:  # a late pose for a frame already passed
+                for d in parts.values():
+                    d.pop(st, None)
+                return
             self._frame = CameraFrame(st, rgb.array, depth.depth_mm(), info.K, None if pose is None else pose.T,
                                       time.monotonic())
             self.frames_received += 1

@@ -265,3 +265,46 @@ def test_base_controller_goal_in_base_frame_composes():
     """The goal the console sends is T_odom_base @ T_bx; check that composition (planar)."""
     T = planar_T(1.0, 2.0, 0.5) @ planar_T(0.3, 0.1, 0.2)
     assert math.atan2(T[1, 0], T[0, 0]) == pytest.approx(0.7)
+
+
+def _camera_parts(stamp, with_pose=True):
+    from robot_bridge import messages as M
+
+    rgb = M.ImageMsg(stamp, "cam", "rgb8", np.zeros((4, 6, 3), np.uint8))
+    depth = M.ImageMsg(stamp, "cam", "16UC1", np.full((4, 6), 1000, np.uint16))
+    info = M.CameraInfoMsg(stamp, "cam", 6, 4, np.eye(3))
+    T = np.eye(4)
+    T[0, 3] = stamp
+    return [("info", info), ("depth", depth), ("rgb", rgb)] + ([("pose", M.PoseStampedMsg(stamp, "base_link", T))]
+                                                               if with_pose else [])
+
+
+def test_camera_frames_wait_for_their_pose_however_the_keys_arrive():
+    """Zenoh delivers each key on its own thread: a frame's pose may land after its images (and a first
+    frame's pose may precede the subscription). The frame then waits for its pose; a robot that sends
+    no pose at all still gets its frames through, without one."""
+    from robot_bridge.client import ZenohRobot
+
+    r = ZenohRobot("fetch")
+    parts = _camera_parts(1.0)
+    for kind, m in parts[:3]:  # images first: held back
+        r._on_cam(kind, m)
+    assert r.latest_frame() is None
+    r._on_cam(*parts[3])
+    f = r.latest_frame()
+    assert f is not None and f.stamp == 1.0 and f.T_bc[0, 3] == 1.0
+
+    for kind, m in _camera_parts(2.0, with_pose=False):  # its pose was lost: held back, then passed by 3.0
+        r._on_cam(kind, m)
+    assert r.latest_frame().stamp == 1.0
+    for kind, m in _camera_parts(3.0)[::-1]:
+        r._on_cam(kind, m)
+    assert r.latest_frame().stamp == 3.0 and r.latest_frame().T_bc[0, 3] == 3.0
+    r._on_cam("pose", _camera_parts(2.0)[3][1])  # a late pose for a frame already passed: no step back
+    assert r.latest_frame().stamp == 3.0
+
+    blind = ZenohRobot("fetch")  # a robot without camera poses
+    for s in (1.0, 2.0, 3.0, 4.0):
+        for kind, m in _camera_parts(s, with_pose=False):
+            blind._on_cam(kind, m)
+    assert blind.latest_frame().stamp == 4.0 and blind.latest_frame().T_bc is None
