@@ -455,3 +455,33 @@ def test_plan_base_keeps_its_own_plan_when_another_torso_height_collides(monkeyp
     res = planner.plan_base(PlanRequest.build(T, torso_lift=0.0))
     assert res.torso_lift == 0.0 and gives_way(res)
     assert len(tried) == len(planner.TORSO_CANDIDATES)  # every other height was tried
+
+
+def test_stage2_warm_start_keeps_to_stage1s_branch_where_the_start_branch_meets_a_limit():
+    """A real e2e reference (box_from_shelf, placement 102, the base re-placed after the second look):
+    the IK chain started from the arm's current joints runs into the wrist-flex limit 10 waypoints in and
+    has to flip the wrist there (18x the velocity limit in one step), which Stage II cannot smooth: the
+    grasp and lift were 2-4 cm off ("out of reach"). Started on Stage I's branch, which reaches every
+    sample from the chosen base, the chain has no such step and the plan tracks within 2 mm."""
+    from pathlib import Path
+
+    import pipeline.planning.stage2 as S2
+    from pipeline.planning.planner import plan_base
+
+    req = PlanRequest.from_npz(Path(__file__).parent / "data" / "box_from_shelf_p102_ref.npz")
+    steps = []
+    orig = S2.warm_start
+
+    def spy(prob, *a, **k):
+        Q = orig(prob, *a, **k)
+        steps.append(float(np.max(np.abs(np.diff(Q, axis=0)) / (prob.vlim * prob.dt[:, None]))))
+        return Q
+
+    S2.warm_start = spy
+    try:
+        p = plan_base(req)
+    finally:
+        S2.warm_start = orig
+    assert p.torso_lift == pytest.approx(req.torso_lift)  # the request's own height plans
+    assert steps[0] < S2._BRANCH_JUMP
+    assert p.metrics.max_trans < 0.002 and p.metrics.frac_within == 1.0

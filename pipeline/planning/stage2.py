@@ -371,6 +371,9 @@ def unwrap_toward(q: np.ndarray, ref: np.ndarray, lower, upper) -> np.ndarray:
 
 
 _ON_TARGET = (1e-3, 1e-2)  # [m], [rad] an IK answer this close is on target
+#: a warm-start step this many times the velocity limit is a branch change (ours: Stage II's
+#: solver smooths out steps up to ~1.2x; a wrist flip is 10-20x)
+_BRANCH_JUMP = 2.0
 
 
 def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
@@ -420,27 +423,6 @@ def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
                 best = (key, q_alt, e_alt)
         return best[1], best[2]
 
-    sol, err = {}, {}
-
-    def segment(a, b):
-        q_b, e_b = solve(b, sol[a])
-        if b - a > 1:
-            span = t_node[b] - t_node[a]
-            split = np.max(np.abs(q_b - sol[a]) / (prob.vlim * span)) > 1.0
-            m = (a + b) // 2
-            if not split:
-                q_m = sol[a] + (t_node[m] - t_node[a]) / span * (q_b - sol[a])
-                et, er = errors(q_m, m)
-                split = (et > 0.05 + max(err[a][0], e_b[0])) or (er > 0.5 + max(err[a][1], e_b[1]))
-            if split:
-                segment(a, m)
-                segment(m, b)
-                return
-        sol[b], err[b] = q_b, e_b
-
-    # node 1 (the first reference pose) first, from q_start; the standoff (node 0) is then
-    # seeded from node 1's answer so both lie on the same IK branch, a short move apart
-    sol[1], err[1] = solve(1, np.asarray(q_start, dtype=np.float64))
     keys = set(range(1, N, stride)) | {N - 1}
     for k in seeds:  # a seeded node replaces the nearest inner grid key (no extra keys)
         near = min(keys, key=lambda j: abs(j - k))
@@ -448,13 +430,54 @@ def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
             keys.discard(near)
         keys.add(k)
     keys = sorted(keys)
-    for a, b in itertools.pairwise(keys):
-        segment(a, b)
-    sol[0], err[0] = solve(0, sol[1])
-    nodes = sorted(sol)
-    Qk = np.array([sol[k] for k in nodes])
-    tk = t_node[nodes]
-    return np.stack([np.interp(t_node, tk, Qk[:, j]) for j in range(prob.n)], axis=1)
+
+    def chain(q_from: np.ndarray) -> tuple[np.ndarray, tuple]:
+        """The warm start with node 1 solved from ``q_from``, and its score (jumps of a branch
+        change, then the summed target error)."""
+        sol, err = {}, {}
+        _chain_keys(sol, err, q_from)
+        nodes = sorted(sol)
+        Qk = np.array([sol[k] for k in nodes])
+        Q = np.stack([np.interp(t_node, t_node[nodes], Qk[:, j]) for j in range(prob.n)], axis=1)
+        et, er = per_pose_errors(kin.fk(Q), prob.T_target)
+        jumps = np.max(np.abs(np.diff(Q, axis=0)) / (prob.vlim * prob.dt[:, None]), axis=1)
+        return Q, (int(np.sum(jumps > _BRANCH_JUMP)), float(np.sum(et) + 0.1 * np.sum(er)))
+
+    def _chain_keys(sol, err, q_from):
+        def segment(a, b):
+            q_b, e_b = solve(b, sol[a])
+            if b - a > 1:
+                span = t_node[b] - t_node[a]
+                split = np.max(np.abs(q_b - sol[a]) / (prob.vlim * span)) > 1.0
+                m = (a + b) // 2
+                if not split:
+                    q_m = sol[a] + (t_node[m] - t_node[a]) / span * (q_b - sol[a])
+                    et, er = errors(q_m, m)
+                    split = (et > 0.05 + max(err[a][0], e_b[0])) or (er > 0.5 + max(err[a][1], e_b[1]))
+                if split:
+                    segment(a, m)
+                    segment(m, b)
+                    return
+            sol[b], err[b] = q_b, e_b
+
+        # node 1 (the first reference pose) first; the standoff (node 0) is then seeded from
+        # node 1's answer so both lie on the same IK branch, a short move apart
+        sol[1], err[1] = solve(1, q_from)
+        for a, b in itertools.pairwise(keys):
+            segment(a, b)
+        sol[0], err[0] = solve(0, sol[1])
+
+    # node 1 from q_start (the shortest lead-in). Its IK branch can run into a joint limit later
+    # on, where the chain must change branch (a jump no velocity limit allows, which Stage II
+    # cannot smooth out): then the chain is also started on Stage I's branch (its configuration
+    # nearest node 1), which reaches every sample from one base, and the better one is kept
+    # (found on e2e box_from_shelf: a wrist-flex limit hit 10 nodes in, 18x the velocity limit).
+    Q, score = chain(np.asarray(q_start, dtype=np.float64))
+    if score[0] and seeds:
+        Q_s1, score_s1 = chain(seeds[min(seeds, key=lambda k: abs(k - 1))])
+        if score_s1 < score:
+            Q = Q_s1
+    return Q
 
 
 # ---------------------------------------------------------------------- solver
