@@ -485,3 +485,16 @@ def test_stage2_warm_start_keeps_to_stage1s_branch_where_the_start_branch_meets_
     assert p.torso_lift == pytest.approx(req.torso_lift)  # the request's own height plans
     assert steps[0] < S2._BRANCH_JUMP
     assert p.metrics.max_trans < 0.002 and p.metrics.frac_within == 1.0
+
+
+def test_a_fixed_base_plan_gets_stage1s_sample_configurations_too():
+    """The same trial's reference after the base was re-placed and driven to (4 mm off): planned with
+    the base where it is, there is no Stage I, and the chain from the current joints flips the wrist
+    twice (27x and 29x the velocity limit); Stage II was 'out of reach' on 29 rows. The fixed-base plan
+    now solves Stage I's sample configurations at the current base for the warm start to fall back on."""
+    from pathlib import Path
+
+    req = PlanRequest.from_npz(Path(__file__).parent / "data" / "box_from_shelf_p102_fixed_base_ref.npz")
+    p = plan(req, fixed_base=True)
+    assert p.metrics.max_trans < 0.002 and p.metrics.frac_within == 1.0
+    assert p.stage2.min_clearance > 0.0

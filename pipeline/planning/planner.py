@@ -199,7 +199,16 @@ def plan(request: PlanRequest, method: str = "hrt1", fixed_base: bool = False,
     if method == "hrt1":
         # Stage I's samples are rows of [standoff, refined poses]: the same rows as Stage II's nodes
         # (ref is the refined reference for hrt1)
-        seeds = None if stage1 is None else dict(zip(stage1.sample_indices.tolist(), stage1.q_samples))
+        if stage1 is None:
+            # a fixed base has no Stage I: its sample configurations are solved here all the same
+            # (the warm start falls back on them where the chain from q_start changes branch)
+            from .stage1 import sample_configurations
+
+            idx, Q_s = sample_configurations(robot.kin, robot.goal, T_target, q_start, robot.lower,
+                                             robot.upper, config.stage1)
+            seeds = dict(zip(idx.tolist(), Q_s))
+        else:
+            seeds = dict(zip(stage1.sample_indices.tolist(), stage1.q_samples))
         s2 = solve_stage2(robot.kin, robot.goal, T_target, dt, q_start, robot.lower, robot.upper,
                           robot.vlim, config.stage2, spheres=robot.spheres, field=field,
                           ref_indices=kept, raise_on_failure=raise_on_failure,

@@ -435,6 +435,27 @@ def solve_samples(kin, goal, T_loc, Q0, lower, upper, iters: int, good_m: float 
     return Q, c
 
 
+def sample_configurations(kin, goal, T_be_ref, q_start, lower, upper, cfg: Stage1Config | None = None):
+    """Stage I's arm configurations with the base where it is (a fixed-base plan): the same N
+    samples, each solved by IK from q_start and from :data:`Q_FORWARD` (the better kept), then
+    re-seeded from its neighbours where still off target. Returns (sample indices (N,), Q (N, n)),
+    the seeds Stage II's warm start uses as it does Stage I's."""
+    cfg = cfg or Stage1Config()
+    K = len(T_be_ref)
+    idx = np.unique(np.round(np.linspace(0, K - 1, min(cfg.n_samples, K))).astype(int))
+    T_s = np.asarray(T_be_ref)[idx]
+    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    N, n = len(idx), kin.n
+    seeds = [np.clip(q_start, lower, upper), np.clip(Q_FORWARD, lower, upper)]
+    Qa, ca = ik_batch(kin, goal, np.concatenate([T_s] * len(seeds)),
+                      np.concatenate([np.broadcast_to(q, (N, n)) for q in seeds]), lower, upper,
+                      iters=SCREEN_ITERATIONS, good=goal.m * 1e-8)
+    pick = np.argmin(ca.reshape(len(seeds), N), axis=0)
+    Q0 = Qa.reshape(len(seeds), N, n)[pick, np.arange(N)]
+    Q, _ = solve_samples(kin, goal, T_s, Q0, lower, upper, iters=SCREEN_ITERATIONS)
+    return idx, Q
+
+
 def _starts(T_s: np.ndarray, guesses) -> list[np.ndarray]:
     """The caller's guesses, then analytic placements facing the samples (module docstring)."""
     out = [np.asarray(g, dtype=np.float64).reshape(3) for g in guesses]
