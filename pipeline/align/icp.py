@@ -46,6 +46,9 @@ class IcpConfig:
     sigma_feature: float = 0.006  # [m] σ_f of a feature match residual
     huber: float = 1.5  # [σ] Huber threshold
     min_correspondences: int = 30  # fewer: ICP is skipped, the feature pose stands
+    max_step_rot: float = 0.0  # [rad] cap on one iteration's rotation (0: none; the search's coarse ICP caps it)
+    max_step_trans: float = 0.0  # [m] cap on one iteration's translation (0: none)
+    damping: float = 0.0  # Levenberg damping λ: H + λ (tr H / 6) I (0: plain Gauss-Newton)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,6 +140,17 @@ def _skew_batch(p: np.ndarray) -> np.ndarray:
                      np.stack([-p[:, 1], p[:, 0], z], -1)], -2)
 
 
+def _capped(dx: np.ndarray, cfg: IcpConfig) -> np.ndarray:
+    """The step scaled down so that its rotation and translation stay within the caps (a surface
+    that leaves a direction free, a sphere's spin, must not send the pose flying)."""
+    f = 1.0
+    if cfg.max_step_rot > 0:
+        f = min(f, cfg.max_step_rot / max(float(np.linalg.norm(dx[:3])), 1e-12))
+    if cfg.max_step_trans > 0:
+        f = min(f, cfg.max_step_trans / max(float(np.linalg.norm(dx[3:])), 1e-12))
+    return dx * f
+
+
 def icp_refine(T0: np.ndarray, demo_cloud: np.ndarray | Cloud, live_cloud: np.ndarray | Cloud,
                anchors_p: np.ndarray, anchors_q: np.ndarray, cfg: IcpConfig = IcpConfig(),
                rng: np.random.Generator | None = None) -> IcpResult:
@@ -184,9 +198,10 @@ def icp_refine(T0: np.ndarray, demo_cloud: np.ndarray | Cloud, live_cloud: np.nd
             dof += 3 * len(e)
         s2 = chi2 / max(dof - 6, 1)
         try:
-            dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            dx = -np.linalg.solve(H + (1e-9 + cfg.damping * np.trace(H) / 6.0) * np.eye(6), g)
         except np.linalg.LinAlgError:
             break
+        dx = _capped(dx, cfg)
         T = make_T(so3_exp(dx[:3]), dx[3:]) @ T
         rms = float(np.sqrt(np.mean(r * r)))
         gate = float(np.clip(3.0 * rms, cfg.min_dist, cfg.max_dist))

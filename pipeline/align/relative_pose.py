@@ -65,6 +65,17 @@ from .features import (
 from .icp import IcpConfig, icp_refine, prepare_cloud
 from .ransac import RansacConfig, msac_cost, ransac_rigid, refit, residuals
 from .score import ScoreConfig, score_pose
+from .search import (
+    SearchConfig,
+    coarse_clouds,
+    make_view,
+    score_both,
+    search,
+    spin_violations,
+    support_normal,
+    yaw_starts,
+    yaw_steps,
+)
 from .types import AlignmentError, FailureReason, RelativePose, RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -83,6 +94,7 @@ class AlignConfig:
     ransac: RansacConfig = dataclasses.field(default_factory=RansacConfig)
     icp: IcpConfig = dataclasses.field(default_factory=IcpConfig)
     score: ScoreConfig = dataclasses.field(default_factory=ScoreConfig)
+    search: SearchConfig = dataclasses.field(default_factory=SearchConfig)
     ratio: float = 0.8  # Lowe's ratio test
     min_depth_px: int = 50  # [px] valid depth readings a set needs in its best frame's mask
     min_unique_inliers: int = 6  # distinct demo points among the pooled inliers, below: NO_CONSENSUS
@@ -94,6 +106,7 @@ class AlignConfig:
     pooled_iterations: int = 1000  # RANSAC triplets drawn from all pairs' matches together
     max_pooled_matches: int = 2000  # pooled matches used to draw and score hypotheses (random subset)
     symmetry_ratio: float = 0.06  # slippage ratio below which a cloud counts as rotationally symmetric
+    symmetry_max_spin_violations: float = 0.075  # ... and turned about its axis, at most this share leaves the view
     static_frac: float = 0.3  # points must lie in voxels this share of a set's frames fill (0: off)
     static_voxel: float = 0.01  # [m] the voxels of that test
     vote_voxel: float = 0.004  # [m] matches within the same demo and live voxels are one correspondence
@@ -216,93 +229,89 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     t0 = time.perf_counter()
     pairs = _pair_matches(demo_f, live_f, config.ratio, config.max_pairs)
     n_matches = int(sum(len(m) for _, _, m in pairs))
-    if n_matches < 3:
-        raise AlignmentError(FailureReason.TOO_FEW_MATCHES,
-                             f"no demo/live frame pair has feature matches ({n_matches} in all; "
-                             f"{sum(f.n for f in demo_f)} demo and {sum(f.n for f in live_f)} live features): "
-                             "too little texture, or not the same object?",
-                             details={"demo_features": [f.n for f in demo_f], "live_features": [f.n for f in live_f]})
-    P = np.concatenate([demo_f[i].xyz[m[:, 0]] for i, j, m in pairs])
-    Q = np.concatenate([live_f[j].xyz[m[:, 1]] for i, j, m in pairs])
-    pair_id = np.concatenate([np.full(len(m), k) for k, (_, _, m) in enumerate(pairs)])
+    if pairs:
+        P = np.concatenate([demo_f[i].xyz[m[:, 0]] for i, j, m in pairs])
+        Q = np.concatenate([live_f[j].xyz[m[:, 1]] for i, j, m in pairs])
+        pair_id = np.concatenate([np.full(len(m), k) for k, (_, _, m) in enumerate(pairs)])
+    else:
+        P, Q, pair_id = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, int)
     timing["match"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rc = config.ransac
-    rng = np.random.default_rng(rc.seed)
-    hyps, hyp_pair, pair_inl, pair_sig = [], [], np.zeros(len(pairs), int), []
-    for k in range(len(pairs)):
-        sel = pair_id == k
-        pf = ransac_rigid(P[sel], Q[sel], rc, rng)
-        if pf is not None and pf.n_inliers >= rc.min_inliers:
-            hyps.append(pf.T)
-            hyp_pair.append(k)
-            pair_inl[k] = pf.n_inliers
-            # the pair's own predicted rotation / centroid error (as the score's σ̂_θ, σ̂_t)
-            n_k = pf.n_inliers
-            pair_sig.append((pf.rms / (max(_spread(P[sel][pf.inliers]), 1e-3) * np.sqrt(n_k)),
-                             pf.rms / np.sqrt(n_k)))
-    n_pair_hyps = len(hyps)
-    # pooled hypotheses: triplets drawn from all pairs' matches at once (few matches per pair)
-    sub = (rng.choice(len(P), config.max_pooled_matches, replace=False)
-           if len(P) > config.max_pooled_matches else np.arange(len(P)))
-    pooled = ransac_rigid(P[sub], Q[sub], dataclasses.replace(rc, iterations=config.pooled_iterations), rng)
-    if pooled is not None and pooled.n_inliers >= rc.min_inliers:
-        hyps.append(pooled.T)
-        hyp_pair.append(-1)
-    # and from the distinct correspondences: a demo / live point pair that several frame pairs
-    # matched counts once, drawn in proportion to how many pairs found it
-    Pu, Qu, votes = _distinct_matches(P, Q, config.vote_voxel)
-    voted = ransac_rigid(Pu, Qu, dataclasses.replace(rc, iterations=config.pooled_iterations), rng, weights=votes)
-    if voted is not None and voted.n_inliers >= 3:
-        hyps.append(voted.T)
-        hyp_pair.append(-2)
-    if not hyps:
-        raise AlignmentError(FailureReason.NO_CONSENSUS,
-                             f"no frame pair has a rigid motion with {rc.min_inliers}+ inlier matches "
-                             f"({n_matches} matches over {len(pairs)} pairs)",
-                             details={"matches": n_matches, "pairs": len(pairs)})
-    Hs = np.stack(hyps)
-    tau = rc.inlier_threshold
-    # the winner explains the most distinct correspondences (not the most repeated ones)
-    cost = msac_cost(residuals(Hs, Pu, Qu), tau)
-    best = int(np.argmin(cost))
-    fit = refit(Hs[best], P, Q, tau, rounds=3)
-    T_feat = fit.T
-    n_unique = _unique_count(P[fit.inliers])
-    if n_unique < config.min_unique_inliers:
-        raise AlignmentError(FailureReason.NO_CONSENSUS,
-                             f"the best rigid motion is supported by only {n_unique} distinct demo features "
-                             f"({fit.n_inliers} matches; need {config.min_unique_inliers}): the demo and live views "
-                             "share too little of the object's surface", details={"inliers": fit.n_inliers,
-                                                                                 "unique_inliers": n_unique})
-    # agreement of the pairs' own poses, and rivals: hypotheses explaining other matches
-    dt, dr = _pose_error_at(Hs[:n_pair_hyps], T_feat, P[fit.inliers])
-    agree = (dt <= config.agree_trans) & (dr <= config.agree_rot)
-    # a pair is consistent when its pose lies within 3 of its own standard errors of the winner
-    sig = np.array(pair_sig).reshape(-1, 2)
-    consistent = (dr <= np.maximum(config.agree_rot, 3.0 * sig[:, 0])) & (dt <= np.maximum(config.agree_trans,
-                                                                                              3.0 * sig[:, 1]))
-    inl_h = residuals(Hs, P[sub], Q[sub]) < tau
-    overlap = (inl_h & fit.inliers[sub][None]).sum(1) / np.maximum(inl_h.sum(1), 1)
-    rival = overlap < 0.5
-    rival_inl = int(inl_h.sum(1)[rival].max()) if rival.any() else 0
-    rival_ratio = rival_inl / max(int(fit.inliers[sub].sum()), 1)
+    feat, alternatives = _feature_pose(P, Q, pair_id, pairs, n_matches, demo_f, live_f, config)
     timing["ransac"] = time.perf_counter() - t0
+    sc = config.search
+    if isinstance(feat, AlignmentError) and not sc.enabled:
+        raise feat
+    # clouds
+    crng = np.random.default_rng(config.ransac.seed)
+    demo_pts = np.concatenate([f.cloud for f in demo_f])
+    live_pts = np.concatenate([f.cloud for f in live_f])
+    D = prepare_cloud(demo_pts, config.icp, crng)
+    L = prepare_cloud(live_pts, config.icp, crng)
+    tau = config.ransac.inlier_threshold
+    # search: multi-hypothesis coarse ICP verified by masked depth and colour (.search)
+    t0 = time.perf_counter()
+    T_start = None if isinstance(feat, AlignmentError) else feat["T_feat"]
+    start_kind = "feature"
+    sres = None
+    consistency = float("nan")
+    if sc.enabled:
+        srng = np.random.default_rng(config.ransac.seed)
+        i_d = int(np.argmax([int(np.count_nonzero(m)) for m in demo_masks]))
+        i_l = int(np.argmax([int(np.count_nonzero(m)) for m in live_masks]))
+        v_d = make_view(demo_frames[i_d].rgb, demo_frames[i_d].depth_m, demo_masks[i_d], K, demo_frames[i_d].T_ref_c,
+                        sc, srng)
+        v_l = make_view(live_frames[i_l].rgb, live_frames[i_l].depth_m, live_masks[i_l], K_l,
+                        live_frames[i_l].T_ref_c, sc, srng)
+        Dc, Lc = coarse_clouds(demo_pts, live_pts, sc, srng)
+        starts: list[tuple[str, np.ndarray]] = []
+        if T_start is not None:
+            starts.append(("feature", T_start))
+        starts += [("ransac", H) for H in alternatives[:sc.top_hypotheses]]
+        up_d = support_normal(demo_frames[i_d].depth_m, demo_masks[i_d], K, demo_frames[i_d].T_ref_c, sc, srng)
+        up_l = support_normal(live_frames[i_l].depth_m, live_masks[i_l], K_l, live_frames[i_l].T_ref_c, sc, srng)
+        if up_d is not None and up_l is not None and len(Dc) and len(Lc):
+            starts += [("yaw", T) for T in yaw_starts(up_d, up_l, Dc.points.mean(0), Lc.points.mean(0),
+                                                      yaw_steps(Lc.points, sc))]
+        sres = search(starts, Dc, Lc, v_d, v_l, sc) if starts else None
+        if sres is not None:
+            c_feat = score_both(T_start, v_d, v_l, sc) if T_start is not None else -np.inf
+            consistency = max(sres.consistency, c_feat)
+            if T_start is None or (sres.start != "feature" and sres.consistency > c_feat + sc.switch_margin):
+                T_start, start_kind = sres.T, sres.start
+    timing["search"] = time.perf_counter() - t0
+    if T_start is None:
+        raise feat if isinstance(feat, AlignmentError) else AlignmentError(
+            FailureReason.NO_CONSENSUS, "no pose hypothesis: no feature consensus and no support plane to search from")
+    if start_kind == "feature":
+        fit, n_unique = feat["fit"], feat["n_unique"]
+    else:  # the matches consistent with the searched pose
+        fit = refit(T_start, P, Q, tau, rounds=1) if len(P) >= 3 else None
+        n_unique = _unique_count(P[fit.inliers]) if fit is not None else 0
+        if isinstance(feat, AlignmentError) and (not np.isfinite(consistency) or consistency < sc.min_consistency):
+            raise feat
+    inl_fit = fit.inliers if fit is not None else np.zeros(len(P), bool)
+    T_feat = T_start
     # ICP
     t0 = time.perf_counter()
     T = T_feat
     icp = None
-    crng = np.random.default_rng(rc.seed)
-    D = prepare_cloud(np.concatenate([f.cloud for f in demo_f]), config.icp, crng)
-    L = prepare_cloud(np.concatenate([f.cloud for f in live_f]), config.icp, crng)
+    icp_reverted = False
     if config.icp.enabled:
-        icp = icp_refine(T_feat, D, L, P[fit.inliers], Q[fit.inliers], config.icp)
+        icp = icp_refine(T_feat, D, L, P[inl_fit], Q[inl_fit], config.icp)
         if icp.applied:
             T = icp.T
+            if sres is not None:  # ICP must not make what the cameras see less consistent
+                c_icp = score_both(T, v_d, v_l, sc)
+                c_start = score_both(T_feat, v_d, v_l, sc)
+                if c_icp < c_start - sc.icp_keep_margin:
+                    T = T_feat
+                    icp_reverted = True
+                consistency = max(c_icp, c_start) if icp_reverted else c_icp
     timing["icp"] = time.perf_counter() - t0
     # evidence beyond the fit: free space, support across pairs, symmetry
     t0 = time.perf_counter()
-    r_final = residuals(T, P, Q)
+    r_final = residuals(T, P, Q) if len(P) else np.zeros(0)
     inl_final = r_final < tau
     vis = visibility_violations(T, D, [f.depth_m for f in live_frames], [f.T_ref_c for f in live_frames], K_l,
                                 live_masks)
@@ -310,7 +319,17 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     n_pi = np.bincount(pair_id[inl_final], minlength=len(pairs))
     judged = n_pm >= 8
     support = float(np.mean(n_pi[judged] >= 3)) if judged.any() else float("nan")
-    sym = symmetry_axis(rotational_slippage(D), rotational_slippage(L), T, config.symmetry_ratio)
+    slip_d, slip_l = rotational_slippage(D), rotational_slippage(L)
+    sym = symmetry_axis(slip_d, slip_l, T, config.symmetry_ratio)
+    sym["sym_spin_violations"] = float("nan")
+    if sym["symmetric"] and sres is not None:
+        # a surface that slips may still have a silhouette that does not turn with it (a hook's
+        # square base plate about its post): turned about the axis, its points must stay in view
+        spin = max(spin_violations(v_d, slip_d.axis, slip_d.point, sc),
+                   spin_violations(v_l, slip_l.axis, slip_l.point, sc))
+        sym["sym_spin_violations"] = spin
+        if not spin <= config.symmetry_max_spin_violations:
+            sym["symmetric"] = False
     sig_spin = sig_perp = float("nan")
     if icp is not None and icp.applied and icp.cov is not None:
         Crr = icp.cov[:3, :3]
@@ -321,23 +340,30 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
             sig_perp = float(np.sqrt(max(np.linalg.eigvalsh(Pp @ Crr @ Pp).max(), 0.0)))
     timing["evidence"] = time.perf_counter() - t0
     # stats and score
-    spread = _spread(P[fit.inliers])
+    spread = _spread(P[inl_fit])
     icp_dt, icp_dr = pose_error(T, T_feat)
+    n_inl = int(inl_fit.sum())
+    fstats = feat if isinstance(feat, dict) else {}
+    n_pair_hyps = int(fstats.get("pairs_with_pose", 0))
     stats = {
         "demo_features": [f.n for f in demo_f], "live_features": [f.n for f in live_f],
         "demo_mask_px": [f.mask_px for f in demo_f], "live_mask_px": [f.mask_px for f in live_f],
-        "pairs": len(pairs), "pairs_with_pose": n_pair_hyps, "pairs_agree": int(agree.sum()),
-        "agree_frac": float(agree.sum() / max(n_pair_hyps, 1)),
-        "consistent_frac": float(consistent.sum() / max(n_pair_hyps, 1)),
+        "pairs": len(pairs), "pairs_with_pose": n_pair_hyps, "pairs_agree": int(fstats.get("pairs_agree", 0)),
+        "agree_frac": float(fstats.get("agree_frac", 0.0)),
+        "consistent_frac": float(fstats.get("consistent_frac", 0.0)),
         "pair_support": support, "pairs_judged": int(judged.sum()),
         "free_space": float(vis.free), "free_space_checked": int(vis.checked), "hidden": float(vis.hidden),
         "hidden_checked": int(vis.facing),
         **sym, "icp_sigma_spin": sig_spin, "icp_sigma_perp": sig_perp,
-        "matches": n_matches, "inliers": int(fit.n_inliers), "inliers_final": int(inl_final.sum()),
-        "inlier_frac": float(fit.n_inliers / max(n_matches, 1)),
+        "matches": n_matches, "inliers": n_inl, "inliers_final": int(inl_final.sum()),
+        "inlier_frac": float(n_inl / max(n_matches, 1)),
         "unique_demo_inliers": int(n_unique),
-        "feat_rms": float(fit.rms), "spread": float(spread),
-        "rival_ratio": float(rival_ratio),
+        "feat_rms": float(fit.rms) if fit is not None and n_inl else float("nan"), "spread": float(spread),
+        "rival_ratio": float(fstats.get("rival_ratio", 0.0)),
+        "feature_consensus": isinstance(feat, dict),
+        "start": start_kind, "consistency": float(consistency), "icp_reverted": icp_reverted,
+        "search_starts": int(sres.starts) if sres is not None else 0,
+        "search_scores": sres.scores if sres is not None else [],
         "icp_applied": bool(icp is not None and icp.applied),
         "icp_fitness": float(icp.fitness) if icp is not None else 0.0,
         "icp_rms": float(icp.rms_plane) if icp is not None and icp.applied else float("nan"),
@@ -351,6 +377,91 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     stats["T_feat"] = T_feat.tolist()
     return RelativePose(T, score, flagged, stats, time.perf_counter() - t_start, "features")
 
+
+def _feature_pose(P: np.ndarray, Q: np.ndarray, pair_id: np.ndarray, pairs: list, n_matches: int,
+                  demo_f: list[FrameFeatures], live_f: list[FrameFeatures],
+                  config: AlignConfig) -> tuple[dict | AlignmentError, list[np.ndarray]]:
+    """Steps 2-3 of the module docstring: the feature pose ``T_feat`` with its fit and the pairs'
+    agreement, or the :class:`AlignmentError` saying why there is no feature consensus (the
+    search may still find a pose); and the distinct hypotheses other than ``T_feat``, best first
+    by MSAC cost (with no consensus: all distinct ones), as starts for the search."""
+    if n_matches < 3:
+        return AlignmentError(FailureReason.TOO_FEW_MATCHES,
+                              f"no demo/live frame pair has feature matches ({n_matches} in all; "
+                              f"{sum(f.n for f in demo_f)} demo and {sum(f.n for f in live_f)} live features): "
+                              "too little texture, or not the same object?",
+                              details={"demo_features": [f.n for f in demo_f],
+                                       "live_features": [f.n for f in live_f]}), []
+    rc = config.ransac
+    rng = np.random.default_rng(rc.seed)
+    hyps, pair_sig = [], []
+    for k in range(len(pairs)):
+        sel = pair_id == k
+        pf = ransac_rigid(P[sel], Q[sel], rc, rng)
+        if pf is not None and pf.n_inliers >= rc.min_inliers:
+            hyps.append(pf.T)
+            # the pair's own predicted rotation / centroid error (as the score's σ̂_θ, σ̂_t)
+            n_k = pf.n_inliers
+            pair_sig.append((pf.rms / (max(_spread(P[sel][pf.inliers]), 1e-3) * np.sqrt(n_k)),
+                             pf.rms / np.sqrt(n_k)))
+    n_pair_hyps = len(hyps)
+    # pooled hypotheses: triplets drawn from all pairs' matches at once (few matches per pair)
+    sub = (rng.choice(len(P), config.max_pooled_matches, replace=False)
+           if len(P) > config.max_pooled_matches else np.arange(len(P)))
+    pooled = ransac_rigid(P[sub], Q[sub], dataclasses.replace(rc, iterations=config.pooled_iterations), rng)
+    if pooled is not None and pooled.n_inliers >= rc.min_inliers:
+        hyps.append(pooled.T)
+    # and from the distinct correspondences: a demo / live point pair that several frame pairs
+    # matched counts once, drawn in proportion to how many pairs found it
+    Pu, Qu, votes = _distinct_matches(P, Q, config.vote_voxel)
+    voted = ransac_rigid(Pu, Qu, dataclasses.replace(rc, iterations=config.pooled_iterations), rng, weights=votes)
+    if voted is not None and voted.n_inliers >= 3:
+        hyps.append(voted.T)
+    if not hyps:
+        return AlignmentError(FailureReason.NO_CONSENSUS,
+                              f"no frame pair has a rigid motion with {rc.min_inliers}+ inlier matches "
+                              f"({n_matches} matches over {len(pairs)} pairs)",
+                              details={"matches": n_matches, "pairs": len(pairs)}), []
+    Hs = np.stack(hyps)
+    tau = rc.inlier_threshold
+    # the winner explains the most distinct correspondences (not the most repeated ones)
+    cost = msac_cost(residuals(Hs, Pu, Qu), tau)
+    order = np.argsort(cost)
+    best = int(order[0])
+    fit = refit(Hs[best], P, Q, tau, rounds=3)
+    T_feat = fit.T
+    n_unique = _unique_count(P[fit.inliers])
+    # the other distinct hypotheses, best first (more than 10° or 3 cm from the ones before)
+    alternatives: list[np.ndarray] = []
+    for k in order[1:]:
+        cand = [T_feat] + alternatives
+        dt, dr = _pose_error_at(np.stack(cand), Hs[k], P[fit.inliers] if fit.n_inliers else P)
+        if np.all((dt > config.rival_trans) | (dr > config.rival_rot)):
+            alternatives.append(Hs[k])
+    if n_unique < config.min_unique_inliers:
+        return AlignmentError(FailureReason.NO_CONSENSUS,
+                              f"the best rigid motion is supported by only {n_unique} distinct demo features "
+                              f"({fit.n_inliers} matches; need {config.min_unique_inliers}): the demo and live "
+                              "views share too little of the object's surface",
+                              details={"inliers": fit.n_inliers, "unique_inliers": n_unique,
+                                       "hypotheses": 1 + len(alternatives)}), [T_feat] + alternatives
+    # agreement of the pairs' own poses, and rivals: hypotheses explaining other matches
+    dt, dr = _pose_error_at(Hs[:n_pair_hyps], T_feat, P[fit.inliers])
+    agree = (dt <= config.agree_trans) & (dr <= config.agree_rot)
+    # a pair is consistent when its pose lies within 3 of its own standard errors of the winner
+    sig = np.array(pair_sig).reshape(-1, 2)
+    consistent = (dr <= np.maximum(config.agree_rot, 3.0 * sig[:, 0])) & (dt <= np.maximum(config.agree_trans,
+                                                                                              3.0 * sig[:, 1]))
+    inl_h = residuals(Hs, P[sub], Q[sub]) < tau
+    overlap = (inl_h & fit.inliers[sub][None]).sum(1) / np.maximum(inl_h.sum(1), 1)
+    rival = overlap < 0.5
+    rival_inl = int(inl_h.sum(1)[rival].max()) if rival.any() else 0
+    rival_ratio = rival_inl / max(int(fit.inliers[sub].sum()), 1)
+    return {"T_feat": T_feat, "fit": fit, "n_unique": n_unique,
+            "pairs_with_pose": n_pair_hyps, "pairs_agree": int(agree.sum()),
+            "agree_frac": float(agree.sum() / max(n_pair_hyps, 1)),
+            "consistent_frac": float(consistent.sum() / max(n_pair_hyps, 1)),
+            "rival_ratio": float(rival_ratio)}, alternatives
 
 def _distinct_matches(P: np.ndarray, Q: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pooled matches with one per (demo voxel, live voxel) pair, and how many each stands for."""

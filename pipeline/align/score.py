@@ -48,8 +48,8 @@ from typing import Any
 
 import numpy as np
 
-FEATURE_NAMES = ("log_pred_rot_deg", "log_unique_inliers", "sqrt_free_space", "icp_fitness")
-SIGNS = (-1, +1, -1, +1)  # the direction each feature may move the score (fit_logistic's bounds)
+FEATURE_NAMES = ("log_pred_rot_deg", "log_unique_inliers", "sqrt_free_space", "icp_fitness", "consistency")
+SIGNS = (-1, +1, -1, +1, +1)  # the direction each feature may move the score (fit_logistic's bounds)
 
 # fitted by `hrt1 bench align --calibrate --seeds 24` (seeds 1000-1023, the eight synthetic tasks,
 # views wide / far / e2e: 1080 cases, 994 with a pose, 940 of them good, 54 bad, 86 failed); there
@@ -58,7 +58,7 @@ SIGNS = (-1, +1, -1, +1)  # the direction each feature may move the score (fit_l
 # the benchmark's seeds 0-5 in the three views (126 cases) 95.7% / 0%; the end-to-end
 # benchmark's first looks (demo seed 0, placements 100-105, eight tasks, classical masks:
 # 90 objects) 3 of 3 bad and 1 of 87 good flagged.
-_WEIGHTS = (-1.2257, 1.0227, -17.8587, 3.1456)
+_WEIGHTS = (-1.2257, 1.0227, -17.8587, 3.1456, 0.0)
 _BIAS = -0.4162
 _FLAG_BELOW = 0.6776
 CALIBRATION = {"seeds": (1000, 1023), "views": ("wide", "far", "e2e"), "cases": 1080, "with_pose": 994,
@@ -99,7 +99,8 @@ def score_features(stats: Mapping[str, Any]) -> np.ndarray:
     n_u = max(_finite(stats.get("unique_demo_inliers"), 1.0), 1.0)
     free = min(max(_finite(stats.get("free_space"), 0.0), 0.0), 1.0)
     fit = _finite(stats.get("icp_fitness"), 0.0) if stats.get("icp_applied", False) else 0.0
-    return np.array([np.log(np.degrees(predicted_rotation_error(stats))), np.log(n_u), np.sqrt(free), fit])
+    cons = min(max(_finite(stats.get("consistency"), 0.0), -1.0), 1.0)
+    return np.array([np.log(np.degrees(predicted_rotation_error(stats))), np.log(n_u), np.sqrt(free), fit, cons])
 
 
 def score_pose(stats: Mapping[str, Any], cfg: ScoreConfig = ScoreConfig()) -> float:
