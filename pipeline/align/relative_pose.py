@@ -20,12 +20,18 @@ Steps, for one object (frames and ΔT as in :mod:`.types`):
    it "agree", within 3 of its own standard errors "are consistent"; the best hypothesis that
    disagrees (more than 10° or 3 cm away) measures ambiguity. The clouds keep only what the
    frames of their set agree on (:func:`~.features.static_support`: not a passing hand).
-4. **ICP** (:mod:`.icp`): anchored point-to-plane ICP of the merged demo cloud onto the merged
-   live cloud, started at T_feat.
+4. **Search** (:mod:`.search`): coarse ICP from T_feat, from the best other distinct RANSAC
+   hypotheses and from yaw-rotated starts about the support plane's normal, each result
+   verified by its masked depth / colour consistency C in both views; another start replaces
+   T_feat when its C is larger by ``search.switch_margin``; with no feature consensus (a
+   turned, far object) the best searched pose stands if its C reaches ``search.min_consistency``.
+   **ICP** (:mod:`.icp`): anchored point-to-plane ICP of the merged demo cloud onto the merged
+   live cloud (anchors: the matches consistent with the start), kept unless it lowers C.
 5. **Evidence** (:mod:`.evidence`): the share of the demo cloud the pose puts in the live
    cameras' free space; the share of frame pairs whose matches support the pose; whether the
-   object is rotationally symmetric (slippage of both clouds), with its axis, so that a spin
-   about it that no texture fixes is recognised as such.
+   object is rotationally symmetric (slippage of both clouds, and each view's silhouette
+   unchanged by a turn about the axis: :func:`~.search.spin_violations`), with its axis, so
+   that a spin about it that no texture fixes is recognised as such.
 6. **Score** (:mod:`.score`): a sign-constrained logistic model of the predicted rotation error,
    the distinct inliers, the free-space violations and the ICP fit,
    calibrated on the alignment benchmark's calibration seeds (near and far views), and the flag.
@@ -106,7 +112,7 @@ class AlignConfig:
     pooled_iterations: int = 1000  # RANSAC triplets drawn from all pairs' matches together
     max_pooled_matches: int = 2000  # pooled matches used to draw and score hypotheses (random subset)
     symmetry_ratio: float = 0.06  # slippage ratio below which a cloud counts as rotationally symmetric
-    symmetry_max_spin_violations: float = 0.075  # ... and turned about its axis, at most this share leaves the view
+    symmetry_max_spin_violations: float = 0.045  # ... and turned about its axis, at most this share leaves the view
     static_frac: float = 0.3  # points must lie in voxels this share of a set's frames fill (0: off)
     static_voxel: float = 0.01  # [m] the voxels of that test
     vote_voxel: float = 0.004  # [m] matches within the same demo and live voxels are one correspondence

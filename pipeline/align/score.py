@@ -1,6 +1,6 @@
 """The pose score: a calibrated probability that ΔT is within 5° / 2 cm of the truth.
 
-Four features of the estimator's statistics (:func:`score_features`), each with a physical
+Five features of the estimator's statistics (:func:`score_features`), each with a physical
 meaning and a known direction, so that the fit can only weigh them, never turn them round::
 
     x = [ ln(σ̂_θ / 1°),    σ̂_θ = r_f / (s √n_u): the rotation error a Kabsch fit of n_u points of
@@ -11,7 +11,9 @@ meaning and a known direction, so that the fit can only weigh them, never turn t
           √φ,               φ: share of the demo cloud that the pose puts in the live cameras'
                             free space (:func:`.evidence.visibility_violations`): a wrong pose
                             puts the object where the live camera sees through                 (−)
-          f_icp ]           f_icp: share of demo cloud points ICP matched (0 without ICP)       (+)
+          f_icp,            f_icp: share of demo cloud points ICP matched (0 without ICP)       (+)
+          C ]               C: the masked depth / colour consistency of the pose in both views
+                            (:func:`.search.score_both`, clipped to [-1, 1]; 0 without it)     (+)
 
     score = 1 / (1 + exp(−(w · x + b))),     sign(w_k) fixed as marked
 
@@ -51,18 +53,21 @@ import numpy as np
 FEATURE_NAMES = ("log_pred_rot_deg", "log_unique_inliers", "sqrt_free_space", "icp_fitness", "consistency")
 SIGNS = (-1, +1, -1, +1, +1)  # the direction each feature may move the score (fit_logistic's bounds)
 
-# fitted by `hrt1 bench align --calibrate --seeds 24` (seeds 1000-1023, the eight synthetic tasks,
-# views wide / far / e2e: 1080 cases, 994 with a pose, 940 of them good, 54 bad, 86 failed); there
-# the threshold flags 49 of the 54 bad poses (90.7%; with the failures 96.4% of all bad cases)
-# and 1 of the 940 good ones (0.1%); 4-fold cross-validation by seed: 90.7% / 0.4%. Held out:
-# the benchmark's seeds 0-5 in the three views (126 cases) 95.7% / 0%; the end-to-end
-# benchmark's first looks (demo seed 0, placements 100-105, eight tasks, classical masks:
-# 90 objects) 3 of 3 bad and 1 of 87 good flagged.
-_WEIGHTS = (-1.2257, 1.0227, -17.8587, 3.1456, 0.0)
-_BIAS = -0.4162
-_FLAG_BELOW = 0.6776
-CALIBRATION = {"seeds": (1000, 1023), "views": ("wide", "far", "e2e"), "cases": 1080, "with_pose": 994,
-               "bad_poses": 54, "failed": 86, "bad_flagged": 0.907, "good_flagged": 0.001}
+# refitted with the search's consistency C (pipeline.align.search) as a fifth feature, on the
+# calibration seeds 1000-1003 (the eight synthetic tasks, views wide / far / e2e: 180 cases, 171
+# with a pose, 164 of them good, 7 bad, 9 failed; `hrt1 bench align --calibrate --seeds 4`):
+# there the threshold flags 7 of the 7 bad poses and 10 of the 164 good ones (6.1%). Few bad
+# cases are left to fit on (the search fixed most of them), so the weights rest on little
+# evidence. The fit put the ICP fitness at 0 (C carries what it said); it is set to 0.5, the bias
+# moved by 0.5 x its mean (the same flags there), so that more of the cloud matched never lowers
+# the score. The previous fit
+# (1080 cases, before the search; weights -1.2257, 1.0227, -17.8587, 3.1456, bias -0.4162, flag
+# below 0.6776) flagged 6.7% of the good ones on the same rows.
+_WEIGHTS = (-0.2424, 0.421, -21.0414, 0.5, 4.1057)
+_BIAS = 1.8478
+_FLAG_BELOW = 0.9428
+CALIBRATION = {"seeds": (1000, 1003), "views": ("wide", "far", "e2e"), "cases": 180, "with_pose": 171,
+               "bad_poses": 7, "failed": 9, "bad_flagged": 1.0, "good_flagged": 0.061}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -276,8 +276,8 @@ def coarse_clouds(demo_points: np.ndarray, live_points: np.ndarray, cfg: SearchC
 def spin_violations(view: View, axis: np.ndarray, point: np.ndarray, cfg: SearchConfig,
                     angles_deg: Sequence[float] = (-50.0, -25.0, 25.0, 50.0)) -> float:
     """The share of a view's masked points that, turned about the axis (``axis``, ``point``:
-    reference camera) by each of ``angles_deg``, the same camera would see through or see
-    outside the object's mask (:func:`consistency` of the turn, from the view into itself).
+    reference camera) by each of ``angles_deg``, land outside the object's grown mask without
+    being hidden there (not behind the observed depth by more than the surface tolerance).
 
     Near 0 for a surface of revolution about that axis: turned, its points stay on it, seen
     inside the silhouette or hidden behind it. Surface slippage alone cannot tell a hook's
@@ -286,10 +286,20 @@ def spin_violations(view: View, axis: np.ndarray, point: np.ndarray, cfg: Search
     a = np.asarray(axis, float)
     a = a / np.linalg.norm(a)
     c = np.asarray(point, float)
+    H, W = view.depth.shape
     viol = total = 0
     for ang in angles_deg:
         R = so3_exp(a * np.deg2rad(ang))
-        _, v, n = consistency(make_T(R, c - R @ c), view, view, cfg)
-        viol += v
-        total += n
+        T = view.T_c_ref @ make_T(R, c - R @ c)
+        X = view.points @ T[:3, :3].T + T[:3, 3]
+        z = np.maximum(X[:, 2], 1e-6)
+        u = np.round(view.K[0, 0] * X[:, 0] / z + view.K[0, 2]).astype(int)
+        v = np.round(view.K[1, 1] * X[:, 1] / z + view.K[1, 2]).astype(int)
+        ins = (X[:, 2] > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        u, v, z = u[ins], v[ins], z[ins]
+        Z = view.depth[v, u]
+        tol = cfg.surface_tol + 3.0 * depth_sigma(z)
+        # outside the silhouette and not hidden behind what the camera sees there
+        viol += int((~view.grown[v, u] & (Z > 0.1) & (z < Z + tol)).sum())
+        total += len(X)
     return viol / total if total else float("nan")
