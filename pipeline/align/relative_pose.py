@@ -369,7 +369,6 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
         "feature_consensus": isinstance(feat, dict),
         "start": start_kind, "consistency": float(consistency), "icp_reverted": icp_reverted,
         "search_starts": int(sres.starts) if sres is not None else 0,
-        "search_scores": sres.scores if sres is not None else [],
         "icp_applied": bool(icp is not None and icp.applied),
         "icp_fitness": float(icp.fitness) if icp is not None else 0.0,
         "icp_rms": float(icp.rms_plane) if icp is not None and icp.applied else float("nan"),
