@@ -260,7 +260,7 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     T_start = None if isinstance(feat, AlignmentError) else feat["T_feat"]
     start_kind = "feature"
     sres = None
-    consistency = float("nan")
+    consistency = c_feat = float("nan")
     if sc.enabled:
         srng = np.random.default_rng(config.ransac.seed)
         i_d = int(np.argmax([int(np.count_nonzero(m)) for m in demo_masks]))
@@ -269,22 +269,24 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
                         sc, srng)
         v_l = make_view(live_frames[i_l].rgb, live_frames[i_l].depth_m, live_masks[i_l], K_l,
                         live_frames[i_l].T_ref_c, sc, srng)
-        Dc, Lc = coarse_clouds(demo_pts, live_pts, sc, srng)
-        starts: list[tuple[str, np.ndarray]] = []
-        if T_start is not None:
-            starts.append(("feature", T_start))
-        starts += [("ransac", H) for H in alternatives[:sc.top_hypotheses]]
-        up_d = support_normal(demo_frames[i_d].depth_m, demo_masks[i_d], K, demo_frames[i_d].T_ref_c, sc, srng)
-        up_l = support_normal(live_frames[i_l].depth_m, live_masks[i_l], K_l, live_frames[i_l].T_ref_c, sc, srng)
-        if up_d is not None and up_l is not None and len(Dc) and len(Lc):
-            starts += [("yaw", T) for T in yaw_starts(up_d, up_l, Dc.points.mean(0), Lc.points.mean(0),
-                                                      yaw_steps(Lc.points, sc))]
-        sres = search(starts, Dc, Lc, v_d, v_l, sc) if starts else None
-        if sres is not None:
-            c_feat = score_both(T_start, v_d, v_l, sc) if T_start is not None else -np.inf
-            consistency = max(sres.consistency, c_feat)
-            if T_start is None or (sres.start != "feature" and sres.consistency > c_feat + sc.switch_margin):
-                T_start, start_kind = sres.T, sres.start
+        c_feat = score_both(T_start, v_d, v_l, sc) if T_start is not None else -np.inf
+        consistency = c_feat if T_start is not None else float("nan")
+        if c_feat < sc.skip_above:  # a feature pose the cameras confirm this well needs no search
+            Dc, Lc = coarse_clouds(demo_pts, live_pts, sc, srng)
+            starts: list[tuple[str, np.ndarray]] = []
+            if T_start is not None:
+                starts.append(("feature", T_start))
+            starts += [("ransac", H) for H in alternatives[:sc.top_hypotheses]]
+            up_d = support_normal(demo_frames[i_d].depth_m, demo_masks[i_d], K, demo_frames[i_d].T_ref_c, sc, srng)
+            up_l = support_normal(live_frames[i_l].depth_m, live_masks[i_l], K_l, live_frames[i_l].T_ref_c, sc, srng)
+            if up_d is not None and up_l is not None and len(Dc) and len(Lc):
+                starts += [("yaw", T) for T in yaw_starts(up_d, up_l, Dc.points.mean(0), Lc.points.mean(0),
+                                                          yaw_steps(Lc.points, sc))]
+            sres = search(starts, Dc, Lc, v_d, v_l, sc) if starts else None
+            if sres is not None:
+                consistency = max(sres.consistency, c_feat)
+                if T_start is None or (sres.start != "feature" and sres.consistency > c_feat + sc.switch_margin):
+                    T_start, start_kind = sres.T, sres.start
     timing["search"] = time.perf_counter() - t0
     if T_start is None:
         raise feat if isinstance(feat, AlignmentError) else AlignmentError(
@@ -307,7 +309,7 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
         icp = icp_refine(T_feat, D, L, P[inl_fit], Q[inl_fit], config.icp)
         if icp.applied:
             T = icp.T
-            if sres is not None:  # ICP must not make what the cameras see less consistent
+            if sc.enabled:  # ICP must not make what the cameras see less consistent
                 c_icp = score_both(T, v_d, v_l, sc)
                 c_start = score_both(T_feat, v_d, v_l, sc)
                 if c_icp < c_start - sc.icp_keep_margin:
@@ -328,7 +330,7 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
     slip_d, slip_l = rotational_slippage(D), rotational_slippage(L)
     sym = symmetry_axis(slip_d, slip_l, T, config.symmetry_ratio)
     sym["sym_spin_violations"] = float("nan")
-    if sym["symmetric"] and sres is not None:
+    if sym["symmetric"] and sc.enabled:
         # a surface that slips may still have a silhouette that does not turn with it (a hook's
         # square base plate about its post): turned about the axis, its points must stay in view
         spin = max(spin_violations(v_d, slip_d.axis, slip_d.point, sc),
@@ -368,7 +370,7 @@ def relative_pose(demo_frames: Sequence[RGBDFrame], demo_masks: Sequence[np.ndar
         "rival_ratio": float(fstats.get("rival_ratio", 0.0)),
         "feature_consensus": isinstance(feat, dict),
         "start": start_kind, "consistency": float(consistency), "icp_reverted": icp_reverted,
-        "search_starts": int(sres.starts) if sres is not None else 0,
+        "search_starts": int(sres.starts) if sres is not None else 0, "consistency_feature": float(c_feat),
         "icp_applied": bool(icp is not None and icp.applied),
         "icp_fitness": float(icp.fitness) if icp is not None else 0.0,
         "icp_rms": float(icp.rms_plane) if icp is not None and icp.applied else float("nan"),

@@ -62,6 +62,8 @@ class SearchConfig:
     switch_margin: float = 0.05  # C must beat the feature pose's by this much to replace it
     icp_keep_margin: float = 0.02  # the fine ICP's pose is kept unless it lowers C by more than this
     min_consistency: float = 0.05  # without a feature consensus, a searched pose needs this C (else no pose)
+    skip_above: float = 0.5  # the feature pose's C at or above which the search is skipped (ours: the
+    #                          benchmark's search replaced feature poses of C <= 0.43 only; about half are above)
 
 
 @dataclasses.dataclass(frozen=True)

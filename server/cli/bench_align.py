@@ -206,7 +206,8 @@ def run_case(case: str, obj: str, inp: dict, truth: dict, config, **info) -> dic
     rot_full, _ = errors(res.T_delta, truth)
     return {**base, "rot_err_deg": round(rot, 4), "rot_err_full_deg": round(rot_full, 4), "trans_err_m": round(trans, 5),
             "symmetric": sym, "score": round(res.score, 4), "flagged": res.flagged, "time_s": round(res.time_s, 4),
-            "cpu_s": round(time.process_time() - c0, 4), "features": score_features(res.stats).round(5).tolist()}
+            "cpu_s": round(time.process_time() - c0, 4), "features": score_features(res.stats).round(5).tolist(),
+            "start": res.stats.get("start"), "c_feature": round(float(res.stats.get("consistency_feature", float("nan"))), 4)}
 
 
 def _good(r: dict, key: str = "rot_err_deg") -> bool:
