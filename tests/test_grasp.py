@@ -147,10 +147,10 @@ def test_synthetic_accuracy_and_baseline(scenes):
         assert np.median(pos) < 0.01, rows  # within 1 cm median
         assert np.median(ax) < 10.0, rows  # approach within 10° median
         assert np.median(ax) < np.median(bax), rows  # better approach than the baseline
+        # better position: the pads hold the object, the tip keypoints lie past them (a tip rule
+        # puts the gripper several millimetres too deep)
+        assert np.median(pos) < 0.6 * np.median(bpos), rows
         assert np.all(r.width[r.ok] >= 0) and np.all(r.width[r.ok] <= 0.1)
-    # with a noisy hand the position is no worse than the baseline's (it is exact on clean keypoints:
-    # the ideal gripper is defined by the same two tip keypoints)
-    assert rows[0.004][0] < rows[0.004][2], rows  # better position than the baseline with a noisy hand
     # no systematic offset on exact keypoints (pad contacts + pad centres); without the smoothness
     # term, which lags a little on these 40-frame demos (fast motion per frame)
     r0 = transfer(_track(kp), TransferConfig(optimize=OptimizeConfig(smooth_weight=0.0)))

@@ -279,15 +279,15 @@ def test_thumb_and_index_tips_touch_opposite_faces_of_the_object(scenes):
         truth = load_truth(path)
         d = truth.demo
         obj = truth.info["objects"][0]
-        clearance = truth.info["hand_tip_clearance"]
         prims_o = [p for p in truth.primitives("demo", truth.grasp_frame) if p.owner == obj["name"]]
         for i in range(truth.grasp_frame, truth.release_frame + 1):
             T_ow = invert(d["T_wo"][i, 0])
             tips_o = d["hand_kp_w"][i][[4, 8]] @ T_ow[:3, :3].T + T_ow[:3, 3]
-            # distance of each tip to the object's surface: the fingertip skin thickness
+            # the tip keypoints (the end of the skin) are outside the object, within a finger's
+            # width of its surface (the pads touch it, the tips curl past them)
             prims_i = [p for p in truth.primitives("demo", i) if p.owner == obj["name"]]
             dist = sdf_prims(prims_i, d["hand_kp_w"][i][[4, 8]]).min(axis=0)
-            assert np.all(np.abs(dist - clearance) < 2e-3), f"{task} frame {i}: tips at {dist}"
+            assert np.all((dist > 0.0) & (dist < 0.02)), f"{task} frame {i}: tips at {dist}"
             # on opposite sides: along the closing axis of the grasp (the pinch frame's y)
             y_o = (T_ow[:3, :3] @ d["T_w_pinch"][i][:3, 1])
             centre = np.asarray(obj["T_o_pinch"])[:3, 3]
@@ -334,18 +334,29 @@ def test_whole_gripper_trajectory_is_reachable_from_the_demo_base(scenes):
 def test_gripper_pose_is_the_pinch_frame_at_the_pad_centre(scene):
     from pipeline.robot.model import GRIPPER_PAD_CENTER_E
 
+    from pipeline.synth.hand import _RADII
+
     truth = load_truth(scene)
     d = truth.demo
     kp = d["hand_kp_w"]
-    pinch = 0.5 * (kp[:, 4] + kp[:, 8])
     pad_w = np.einsum("fij,j->fi", d["T_we"][:, :3, :3], np.asarray(GRIPPER_PAD_CENTER_E)) + d["T_we"][:, :3, 3]
-    assert np.allclose(pad_w, pinch, atol=1e-9)
-    y = kp[:, 8] - kp[:, 4]
-    y /= np.linalg.norm(y, axis=1, keepdims=True)
-    assert np.allclose(d["T_we"][:, :3, 1], y, atol=1e-9)  # closing axis thumb -> index
+    assert np.allclose(pad_w, d["T_w_pinch"][:, :3, 3], atol=1e-9)
+    assert np.allclose(d["T_we"][:, :3, :3], d["T_w_pinch"][:, :3, :3], atol=1e-12)
+    # the pinch point is where the fingertips' end spheres touch the held width: each sphere
+    # (radius r, centre r before the tip keypoint along the last phalanx) one radius off it
+    y = d["T_w_pinch"][:, :3, 1]
+    scale = truth.info["hand_scale"]
+    for tip, dip, r, sign in ((4, 3, _RADII["thumb"][2], -1.0), (8, 7, _RADII["index"][2], 1.0)):
+        r *= scale
+        u = kp[:, tip] - kp[:, dip]
+        centre = kp[:, tip] - r * u / np.linalg.norm(u, axis=1, keepdims=True)
+        off = centre - pad_w
+        along = np.einsum("fi,fi->f", off, y)
+        assert np.allclose(off, along[:, None] * y, atol=1e-6)  # on the closing line
+        assert np.all(sign * along >= r - 1e-6)  # outside the held width, one radius further out
     x = d["T_we"][:, :3, 0]
     back = kp[:, [0, 5, 9, 13, 17]].mean(axis=1)
-    assert np.all(np.einsum("fi,fi->f", x, pinch - back) > 0)  # approach: from the back of the hand
+    assert np.all(np.einsum("fi,fi->f", x, pad_w - back) > 0)  # approach: from the back of the hand
     T_cw = invert(np.asarray(truth.info["robot"]["demo"]["T_wc"]))
     assert np.allclose(np.einsum("ij,fjk->fik", T_cw, d["T_we"]), d["T_ce"], atol=1e-12)
 

@@ -21,25 +21,32 @@ FX = 574.0527954101562
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_hand_pinch_has_fixed_bones_and_the_requested_aperture(side):
     hand = HandModel(side, scale=1.03)
-    lengths, frames = [], []
-    for a in np.linspace(0.02, 0.10, 9):
+    T = hand.T_h_pinch()
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    lengths, offsets = [], []
+    for a in np.linspace(0.01, 0.12, 12):
         kp = hand.keypoints_hand(a)
         lengths.append([np.linalg.norm(kp[i] - kp[j]) for i, j in BONES])
-        assert np.linalg.norm(kp[8] - kp[4]) == pytest.approx(a + 2 * hand.tip_clearance, abs=1e-9)
-        frames.append(pinch_frame(kp))
+        # the pads (not the tip keypoints) are on the closing line, ``a`` apart about the pinch point
+        pads = hand.pads_hand(a)
+        goal = T[:3, 3] + np.outer([-0.5 * a, 0.5 * a], T[:3, 1])
+        assert np.abs(pads - goal).max() < 1e-6
+        # the tips are outside the held width and off the pinch point (what a tip rule gets wrong)
+        assert np.linalg.norm(kp[8] - kp[4]) > a + 0.008
+        offsets.append(np.linalg.norm(0.5 * (kp[4] + kp[8]) - T[:3, 3]))
     assert np.ptp(np.array(lengths), axis=0).max() < 1e-9  # rigid bones, only joints move
-    for T in frames:  # the pinch frame does not depend on the aperture
-        dt, dr = pose_error(T, frames[0])
-        assert dt < 1e-9 and dr < 1e-9
-        assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    assert 0.004 < np.median(offsets) < 0.012
 
 
 def test_hand_placed_by_its_pinch_frame():
     hand = HandModel("right")
     T_w_pinch = make_T(so3_exp([0.3, -1.2, 0.4]), [0.2, -0.1, 0.8])
     kp, T_wh = hand.keypoints_world(T_w_pinch, 0.06)
-    dt, dr = pose_error(pinch_frame(kp), T_w_pinch)
+    dt, dr = pose_error(T_wh @ hand.T_h_pinch(), T_w_pinch)
     assert dt < 1e-12 and dr < 1e-9
+    # a keypoint-only pinch frame is close, not exact
+    dt, dr = pose_error(pinch_frame(kp), T_w_pinch)
+    assert 0.002 < dt < 0.015 and dr < np.radians(25)
     # the thumb is on the hand frame's +y side for a right hand, -y for a left one
     kp_r = HandModel("right").keypoints_hand(0.05)
     kp_l = HandModel("left").keypoints_hand(0.05)

@@ -13,12 +13,16 @@ How a hand becomes a map, step by step (all vectorised over frames):
    thenar capsule (wrist -> thumb CMC). Each point has an outward normal and a part label. From a
    mesh (MANO's 778 vertices): the vertices are the points; each takes the part of its nearest
    bone and the normal pointing away from it.
-2. **Contact.** A pinching hand holds an object between its thumb and index fingertip pads;
-   the pads' contact surfaces lie one distal capsule radius inside the two tip keypoints along
-   the tip-to-tip line (the tip keypoint is the end of the skin). ``aperture a = ‖kp8 - kp4‖ -
-   r_thumb - r_index`` is the width of what the hand holds. (Closest points of the two distal
-   capsules were tried first: a thumb whose last phalanx points away from the index finger puts
-   that "contact" at the thumb's IP joint, 2 to 3 cm from where the object is held.)
+2. **Contact.** A pinching hand holds an object between its thumb and index fingertip pads.
+   Each fingertip ends in a half sphere of the last phalanx's radius ``r`` (the distal capsule's
+   end: the tip keypoint is the end of the skin), centred ``S = tip - r u`` (``u`` along the last
+   phalanx, from its proximal joint to the tip). An object held between the two tips touches both
+   spheres on the line joining their centres: contacts ``S_t + r_t y`` and ``S_i - r_i y``, ``y``
+   from ``S_t`` to ``S_i``; ``aperture a = ‖S_i - S_t‖ - r_t - r_i`` is the width of what the hand
+   holds. The tip keypoints themselves lie about a radius beyond the contacts along each finger
+   (a tip-to-tip rule puts the pinch several millimetres too deep). (Closest points of the two
+   whole distal capsules were tried first: a thumb whose last phalanx points away from the index
+   finger puts that "contact" at the thumb's IP joint, 2 to 3 cm from where the object is held.)
 3. **Sphere frame {s}** (``ugcs`` module): origin ``c`` = midpoint of the contacts, ``y_s`` thumb
    -> index contact, ``x_s`` from the back of the hand (mean of wrist and the four knuckles)
    towards ``c``, made orthogonal to ``y_s``.
@@ -63,10 +67,6 @@ class HandSurfaceConfig:
     visibility_cell_deg: float = 6.0  # [deg] cell of the "first surface seen from c" test; 0 = off
     visibility_depth: float = 0.006  # [m] a point this much behind the nearest one of its cell is hidden
     canonical_radius: float = CANONICAL_RADIUS  # [m]
-    # [m] tip keypoint -> pad contact along the tip-to-tip line, for thumb and index alike (the
-    # fingertip pulp; reference hand, scaled). Was the distal capsule radius (9.0 / 7.8 mm), which
-    # put the pinch point 0.6 mm towards the index finger.
-    tip_skin: float = 0.008
     # add the two fingertip pad contacts as map points (part thumb / index, normal along the
     # closing direction, depth 0): where the hand actually touches what it holds; their (λ, φ) are
     # exactly those of the two pad centres
@@ -310,18 +310,19 @@ def hand_map(keypoints, side=None, vertices=None, config: HandSurfaceConfig = Ha
         pts = vertices
         nrm, part_f, _, depth = _mesh_surface(kp, vertices)
         part = part_f
-    # contacts: the fingertip pulp (``tip_skin``, the same on thumb and index) inside each tip
-    # keypoint, along the tip-to-tip line
-    r_t = config.tip_skin * scale
-    r_i = config.tip_skin * scale
-    d = kp[:, 8] - kp[:, 4]
+    # contacts: where the two fingertip end spheres face each other (module docstring, step 2)
+    r_t = _RADII[THUMB][2] * scale
+    r_i = _RADII[INDEX][2] * scale
+    S_t = kp[:, 4] - r_t[:, None] * _unit(kp[:, 4] - kp[:, 3])
+    S_i = kp[:, 8] - r_i[:, None] * _unit(kp[:, 8] - kp[:, 7])
+    d = S_i - S_t
     tip_dist = np.linalg.norm(d, axis=-1)
     close = ok & (tip_dist < 1e-3)
     reason[close] = "degenerate hand (thumb and index tips coincide)"
     ok = ok & ~close
     y = _unit(d)
-    c_t = kp[:, 4] + r_t[:, None] * y
-    c_i = kp[:, 8] - r_i[:, None] * y
+    c_t = S_t + r_t[:, None] * y
+    c_i = S_i - r_i[:, None] * y
     anchor = np.zeros(pts.shape[1], dtype=bool)
     if config.contact_points:
         pts = np.concatenate([pts, c_t[:, None], c_i[:, None]], axis=1)

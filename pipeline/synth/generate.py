@@ -25,8 +25,8 @@ Truth format (``truth/``)
 ``truth.json``::
 
     format_version, generator, task, task_description, seed, fps, image_size [W, H], K (3x3),
-    hand_side, hand_scale, hand_tip_clearance [m] (thumb / index tip keypoints lie this far
-    outside the grasped faces), num_frames {demo, live}, grasp_frame, release_frame,
+    hand_side, hand_scale (the thumb and index fingertip pads touch the grasped faces; the tip
+    keypoints lie about a finger radius beyond them: ``hand.HandModel``), num_frames {demo, live}, grasp_frame, release_frame,
     phases [names: motion.PHASES, or motion.WIPE_PHASES for a task that wipes],
     keyframes [first frame of each phase, then the last frame],
     keypoint_names [21, MediaPipe order], hand_bones [[i, j]...],
@@ -90,7 +90,7 @@ from ..errors import InputError
 from ..geometry import invert, make_T, planar_T, rot_z, so3_exp
 from . import camera as cam
 from .depth_noise import KinectNoise
-from .hand import BONES, KEYPOINT_NAMES, HandModel, gripper_pose_from_keypoints
+from .hand import BONES, KEYPOINT_NAMES, HandModel, gripper_pose_from_pinch
 from .motion import MIN_FRAMES, PHASES, plan_motion
 from .primitives import Primitive, box, plane
 from .raycast import Buffers, RayCaster
@@ -520,7 +520,7 @@ def plan_scene(task: str, seed: int, config: SynthConfig = SynthConfig()) -> Sce
         T_we = np.zeros((F, 4, 4))
         for i in range(F):
             kp_w[i], T_wh[i] = hand.keypoints_world(motion.T_w_pinch[i], motion.aperture[i])
-            T_we[i] = gripper_pose_from_keypoints(kp_w[i], pad)
+            T_we[i] = gripper_pose_from_pinch(motion.T_w_pinch[i], pad)
         grip_w = np.minimum(motion.aperture, max_open)
         if config.check_reach:
             T_be = np.einsum("ij,fjk->fik", invert(T_wb), T_we)
@@ -779,7 +779,6 @@ def _truth(plan: ScenePlan, demo_masks, demo_amodal, live_masks, live_amodal, kp
         "K": K.tolist(),
         "hand_side": plan.hand.side,
         "hand_scale": plan.hand.scale,
-        "hand_tip_clearance": plan.hand.tip_clearance,
         "num_frames": {"demo": F, "live": L},
         "grasp_frame": plan.grasp_frame,
         "release_frame": plan.release_frame,

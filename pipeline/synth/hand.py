@@ -6,18 +6,26 @@ Keypoints are in MediaPipe's 21-joint order (= OpenPose's = MANO/HaMeR's), defin
 The hand frame {h} (right hand): origin at the wrist, x towards the middle MCP, y towards the
 thumb side, z = x × y out of the back of the hand. A left hand is the mirror image (y -> -y).
 
-The demonstrators of HRT1 grasp like a parallel gripper: thumb tip and index tip on opposite
-faces of the object. The model poses exactly that: for an aperture ``A`` the index tip is put at
-``P + A/2 c`` and the thumb tip at ``P - A/2 c`` (``P``, ``c``: a fixed pinch point and closing
-direction in {h}), each finger solved as a planar chain with coupled distal joints; the other
-three fingers curl by an amount that grows as the hand closes.
+The demonstrators of HRT1 grasp like a parallel gripper: thumb and index finger on opposite
+faces of the object. They touch it with their fingertip *pads*, not with the tip keypoints
+(MediaPipe's / MANO's tip keypoint is the end of the finger): each fingertip ends in a half
+sphere of the last phalanx's radius, and that sphere touches the face. The model poses exactly
+that: for an aperture ``A`` the index pad is put at ``P + A/2 c`` and the thumb pad at
+``P - A/2 c`` (``P``, ``c``: a fixed pinch point and closing direction in {h}), i.e. the
+fingertip sphere centres one radius further out; each finger is solved as a planar chain with
+coupled distal joints whose end is that sphere centre (rigid on the last phalanx); the other
+three fingers curl by an amount that grows as the hand closes. The tip keypoints then sit a
+radius beyond the sphere centres along each finger, 5 to 8 mm off the pinch point (more along
+the approach than across it), by amounts that depend on how each finger bends. (The distal
+capsules press up to ~3 mm into the held object, as a fingertip's pulp does.)
 
-The **pinch frame** (= the ideal gripper frame, up to the pad offset) is computed from keypoints
-alone (:func:`pinch_frame`): origin midway between thumb tip and index tip, y from thumb tip to
-index tip (closing direction), x from the back of the hand (mean of wrist and the four finger
-MCPs) towards the pinch point, made orthogonal to y (the approach direction), z = x × y. With
-the construction above it is the same for every aperture, so a grasp frame in the world fixes the
-hand's pose: ``T_wh = T_w_pinch · inv(T_h_pinch)``.
+The **pinch frame** (= the ideal gripper frame, up to the pad offset) is fixed in {h}
+(:meth:`HandModel.T_h_pinch`): origin ``P``, y along ``c`` (thumb -> index, the closing
+direction), x from the back of the hand (mean of wrist and the four finger MCPs, which do not
+move) towards ``P``, made orthogonal to y (the approach direction), z = x × y. So a grasp frame
+in the world fixes the hand's pose: ``T_wh = T_w_pinch · inv(T_h_pinch)``, and the ideal gripper
+does not depend on any keypoint. :func:`pinch_frame` builds the same axes from keypoints alone
+(origin midway between the tip keypoints): that is what a keypoint-only rule can see.
 """
 from __future__ import annotations
 
@@ -45,37 +53,43 @@ _SPLAY = {"middle": 0.0, "ring": -0.10, "pinky": -0.22}  # [rad] about z_h
 # curl (MCP, PIP, DIP) [rad] of the three free fingers, hand open -> closed
 _CURL_OPEN = np.array([0.55, 0.75, 0.45])
 _CURL_CLOSED = np.array([1.10, 1.45, 0.80])
-_PINCH_P = np.array([0.115, 0.012, -0.050])  # pinch point in {h}
+_PINCH_P = np.array([0.115, 0.012, -0.050])  # pinch point (midway between the pads) in {h}
 _PINCH_C = np.array([0.77, 0.0, 0.64])  # closing direction (thumb -> index) in {h}
+_INDEX_BEND = np.array([0.0, 0.0, -1.0])  # the index finger curls towards the palm
+_THUMB_BEND = np.array([0.0, -0.8, -0.3])  # the thumb towards the index finger
+
+
+def _frame(p: np.ndarray, y: np.ndarray, back: np.ndarray) -> np.ndarray:
+    """Origin ``p``, y along ``y``, x from ``back`` towards ``p`` made orthogonal to y, z = x × y."""
+    y = y / np.linalg.norm(y)
+    x = p - back
+    x = x - (x @ y) * y
+    x /= np.linalg.norm(x)
+    return make_T(np.stack([x, y, np.cross(x, y)], 1), p)
 
 
 def pinch_frame(kp: np.ndarray) -> np.ndarray:
-    """Pinch frame T (4, 4) from 21 keypoints (any frame; see the module docstring)."""
+    """Pinch frame T (4, 4) from 21 keypoints alone: origin midway between the tip keypoints."""
     kp = np.asarray(kp, dtype=np.float64)
-    p = 0.5 * (kp[THUMB_TIP] + kp[INDEX_TIP])
-    y = kp[INDEX_TIP] - kp[THUMB_TIP]
-    y /= np.linalg.norm(y)
-    back = kp[list(BACK_OF_HAND)].mean(axis=0)
-    x = p - back
-    x -= (x @ y) * y
-    x /= np.linalg.norm(x)
-    z = np.cross(x, y)
-    return make_T(np.stack([x, y, z], 1), p)
+    return _frame(0.5 * (kp[THUMB_TIP] + kp[INDEX_TIP]), kp[INDEX_TIP] - kp[THUMB_TIP],
+                  kp[list(BACK_OF_HAND)].mean(axis=0))
 
 
-def gripper_pose_from_keypoints(kp: np.ndarray, pad_center_e) -> np.ndarray:
-    """Ideal gripper_link pose (same frame as kp): pad centre at the pinch, axes of the pinch frame."""
-    T = pinch_frame(kp)
+def gripper_pose_from_pinch(T_pinch: np.ndarray, pad_center_e) -> np.ndarray:
+    """Ideal gripper_link pose: pad centre at the pinch point, axes of the pinch frame."""
+    T = np.array(T_pinch, dtype=np.float64)
     T[:3, 3] -= T[:3, :3] @ np.asarray(pad_center_e, dtype=np.float64)
     return T
 
 
-def _planar_chain(base, target, bend, lengths, coupling, max_flex: float = 2.2) -> np.ndarray:
+def _planar_chain(base, target, bend, lengths, coupling, max_flex: float = 2.2,
+                  end_back: float = 0.0) -> np.ndarray:
     """Joint positions (n+1, 3) of a planar chain from ``base`` whose end reaches ``target``.
 
     The chain lies in the plane spanned by (target - base) and ``bend``, curls towards ``bend``
     (its joints bulge to the other side); joint k >= 2 flexes ``coupling[k-2]`` times joint 1's
-    flexion. Out of reach -> straight towards the target.
+    flexion. The end is the point ``end_back`` before the last joint along the last link (0: the
+    last joint). Out of reach -> straight towards the target.
     """
     base = np.asarray(base, float)
     rel = np.asarray(target, float) - base
@@ -87,25 +101,25 @@ def _planar_chain(base, target, bend, lengths, coupling, max_flex: float = 2.2) 
     mult = np.concatenate([[0.0], [1.0], np.asarray(coupling, float)])  # proximal angle free
 
     def shape(theta):
-        ang = np.cumsum(mult * theta)[: len(L)] if len(mult) >= len(L) else None
+        ang = np.cumsum(mult * theta)[: len(L)]
         pts = np.zeros((len(L) + 1, 2))
         for k in range(len(L)):
             pts[k + 1] = pts[k] + L[k] * np.array([np.cos(ang[k]), np.sin(ang[k])])
-        return pts
+        return pts, pts[-1] - end_back * np.array([np.cos(ang[-1]), np.sin(ang[-1])])
 
     lo, hi = 0.0, max_flex
-    if np.linalg.norm(shape(lo)[-1]) <= dist:
+    if np.linalg.norm(shape(lo)[1]) <= dist:
         theta = lo
     else:
         for _ in range(60):
             mid = 0.5 * (lo + hi)
-            if np.linalg.norm(shape(mid)[-1]) > dist:
+            if np.linalg.norm(shape(mid)[1]) > dist:
                 lo = mid
             else:
                 hi = mid
         theta = 0.5 * (lo + hi)
-    pts = shape(theta)
-    beta = np.arctan2(pts[-1, 1], pts[-1, 0])
+    pts, end = shape(theta)
+    beta = np.arctan2(end[1], end[0])
     c, s = np.cos(-beta), np.sin(-beta)
     pts = pts @ np.array([[c, s], [-s, c]])
     return base + pts[:, :1] * e1 + pts[:, 1:] * e2
@@ -113,11 +127,10 @@ def _planar_chain(base, target, bend, lengths, coupling, max_flex: float = 2.2) 
 
 @dataclasses.dataclass(frozen=True)
 class HandModel:
-    """A hand of a given side and size; ``tip_clearance`` is the fingertip skin thickness [m]."""
+    """A hand of a given side and size."""
 
     side: Literal["right", "left"] = "right"
     scale: float = 1.0
-    tip_clearance: float = 0.008  # [m] thumb / index tip keypoints sit this far outside the faces
     forearm_length: float = 0.27  # [m]
     upper_arm_length: float = 0.30  # [m]
 
@@ -127,21 +140,33 @@ class HandModel:
             p[..., 1] *= -1.0
         return p
 
-    def keypoints_hand(self, aperture: float) -> np.ndarray:
-        """21 keypoints (21, 3) in {h} with thumb tip and index tip ``aperture + 2 tip_clearance`` apart."""
+    def _pinch_fingers(self, aperture: float):
+        """(thumb joints (4, 3), index joints (4, 3), thumb pad, index pad) in {h}, unmirrored.
+
+        The skin of a finger ends at its tip keypoint in a half sphere of the last phalanx's
+        radius ``r``: its centre is ``r`` before the tip along the last link (rigid on it, so
+        each chain is solved for that centre directly). The two spheres touch the pinch line
+        ``aperture`` apart: centres at ``P ∓ (aperture/2 + r) c``, pads (the touching points) at
+        ``P ∓ aperture/2 c``.
+        """
         s = self.scale
-        A = aperture + 2.0 * self.tip_clearance
+        P, c = _PINCH_P * s, _PINCH_C / np.linalg.norm(_PINCH_C)
+        L_i, L_t = np.array(_LENGTHS["index"]) * s, np.array(_LENGTHS["thumb"]) * s
+        r_i, r_t = _RADII["index"][2] * s, _RADII["thumb"][2] * s
+        pad_i, pad_t = P + 0.5 * aperture * c, P - 0.5 * aperture * c
+        index = _planar_chain(np.array(_MCP["index"]) * s, pad_i + r_i * c, _INDEX_BEND, L_i, [0.75],
+                              end_back=r_i)
+        thumb = _planar_chain(np.array(_THUMB_CMC) * s, pad_t - r_t * c, _THUMB_BEND, L_t, [0.8],
+                              end_back=r_t)
+        return thumb, index, pad_t, pad_i
+
+    def keypoints_hand(self, aperture: float) -> np.ndarray:
+        """21 keypoints (21, 3) in {h} with the thumb and index pads ``aperture`` apart."""
+        s = self.scale
         closed = float(np.clip(1.0 - (aperture - 0.02) / 0.09, 0.0, 1.0))
         kp = np.zeros((21, 3))
-        P, c = _PINCH_P * s, _PINCH_C / np.linalg.norm(_PINCH_C)
-        palmar = np.array([0.0, 0.0, -1.0])
-        # index: planar chain to P + A/2 c, curling towards the palm
-        mcp = np.array(_MCP["index"]) * s
-        kp[5:9] = _planar_chain(mcp, P + 0.5 * A * c, palmar, np.array(_LENGTHS["index"]) * s, [0.75])
-        # thumb: from the CMC to P - A/2 c, curling towards the index (joints bulge radially)
-        cmc = np.array(_THUMB_CMC) * s
-        bend = np.array([0.0, -0.8, -0.3])
-        kp[1:5] = _planar_chain(cmc, P - 0.5 * A * c, bend, np.array(_LENGTHS["thumb"]) * s, [0.8])
+        palmar = _INDEX_BEND  # the free fingers curl towards the palm too
+        kp[1:5], kp[5:9], _, _ = self._pinch_fingers(aperture)
         # middle, ring, pinky: fixed curl, more when closed
         curl = _CURL_OPEN + closed * (_CURL_CLOSED - _CURL_OPEN)
         for base_idx, name in ((9, "middle"), (13, "ring"), (17, "pinky")):
@@ -156,13 +181,21 @@ class HandModel:
         return self._mirror(kp)
 
     def T_h_pinch(self) -> np.ndarray:
-        """Pinch frame in {h} (independent of the aperture by construction)."""
-        return pinch_frame(self.keypoints_hand(0.05))
+        """Pinch frame in {h}: fixed (the back-of-hand keypoints do not move with the aperture)."""
+        back = np.array([[0.0, 0.0, 0.0]] + [_MCP[f] for f in ("index", "middle", "ring", "pinky")])
+        P = self._mirror(_PINCH_P * self.scale)
+        c = self._mirror(_PINCH_C / np.linalg.norm(_PINCH_C))
+        return _frame(P, c, self._mirror(back.mean(axis=0) * self.scale))
+
+    def pads_hand(self, aperture: float) -> np.ndarray:
+        """(thumb pad, index pad) (2, 3) in {h}."""
+        _, _, pad_t, pad_i = self._pinch_fingers(aperture)
+        return self._mirror(np.stack([pad_t, pad_i]))
 
     def keypoints_world(self, T_w_pinch: np.ndarray, aperture: float) -> tuple[np.ndarray, np.ndarray]:
         """(keypoints (21, 3) in {w}, T_wh) for the pinch frame placed at ``T_w_pinch``."""
         kp_h = self.keypoints_hand(aperture)
-        T_wh = T_w_pinch @ invert(pinch_frame(kp_h))
+        T_wh = T_w_pinch @ invert(self.T_h_pinch())
         return kp_h @ T_wh[:3, :3].T + T_wh[:3, 3], T_wh
 
     def arm_points(self, T_wh: np.ndarray, shoulder_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

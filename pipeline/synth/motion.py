@@ -89,8 +89,8 @@ def key_frames(n_frames: int, rng: np.random.Generator | None = None, wipe: bool
 @dataclasses.dataclass
 class DemoMotion:
     T_w_pinch: np.ndarray  # (F, 4, 4)
-    aperture: np.ndarray  # (F,) [m] object-facing distance between thumb and index (tip keypoints are
-    # ``tip_clearance`` further out each)
+    aperture: np.ndarray  # (F,) [m] distance between the thumb and index pads (the tip keypoints
+    # lie about a finger radius beyond them: ``hand.HandModel``)
     phase: np.ndarray  # (F,) int index into PHASES
     grasp_frame: int
     release_frame: int

@@ -15,16 +15,17 @@ Errors against the scene's ideal ``T_ce``: pad-centre position [m] and approach-
 (gripper_link x), medians over the frames each method marked ok; the opening's error; grasp and
 release frames from the aperture against the truth.
 
-Two truths. ``kp`` (the scene's ``T_we``, ``pipeline.synth.hand.gripper_pose_from_keypoints``):
-pad centre at the midpoint of the thumb and index *tip keypoints*, axes of the pinch frame (x
-from the back-of-hand keypoints towards that midpoint). It is defined from the same two tip
-keypoints the baseline puts its pad centre between (baseline position error exactly 0 on clean
-keypoints, by construction) and from the same back-of-hand axis the UGCS sphere frame uses.
-``obj`` (held frames only, grasp..release): the pads on the manipulated object's faces at its
-grasp point, ``T_c_o(i) · T_o_pinch · tilt(grasp_tilt)`` with the object's ``grasp_width``
-(``T_o_pinch`` / ``grasp_width`` are in truth.json), independent of any keypoint. Rows carry
-``*_kp`` (all frames) and ``*_obj`` (held frames) errors; ``pos_err_m_median`` /
-``axis_err_deg_median`` are the ``kp`` ones. ``--noise`` 0.004 per coordinate is a mean 3D
+Two truths. ``kp`` (the scene's ``T_we``, ``pipeline.synth.hand.gripper_pose_from_pinch``): the
+pads at the hand's pinch point (where its thumb and index fingertip pads hold the object; the tip
+keypoints lie about a finger radius beyond them, 5 to 8 mm off it), axes of the pinch frame (x
+from the back of the hand towards it), all frames. ``obj`` (held frames only, grasp..release):
+the pads on the manipulated object's faces at its grasp point, ``T_c_o(i) · T_o_pinch ·
+tilt(grasp_tilt)`` with the object's ``grasp_width`` (``T_o_pinch`` / ``grasp_width`` are in
+truth.json), independent of the hand. Rows carry ``*_kp`` (all frames) and ``*_obj`` (held
+frames) errors; ``pos_err_m_median`` / ``axis_err_deg_median`` are the ``kp`` ones. (Until the
+synthetic hand touched with its pads, its tip keypoints were posed on the faces and ``kp`` was
+the baseline's own construction: baseline position error exactly 0.)
+``--noise`` 0.004 per coordinate is a mean 3D
 keypoint error of 6.4 mm, about HaMeR's Procrustes-aligned error (PA-MPJPE ~6 mm on FreiHAND);
 0.008 (12.8 mm) is about its error without the alignment. One row per (method, noise); the ugcs row
 says whether 400 frames took at most 2 s (``pass``). ``cold_seconds``: the first call in the
