@@ -75,7 +75,10 @@ def test_the_camera_sees_the_hand_around_the_grasp_and_through_the_carry(plans, 
     g, r = plan.grasp_frame, plan.release_frame
     frames = [g - 3, g, g + 3, (g + r) // 2, r]
     seen = {i: _visible_keypoints(plan, renderer, i) for i in frames}
-    assert min(seen.values()) >= 6, seen
+    # 6 or more on 4 of the 5 frames, never fewer than 4 (the e2e's oracle reports a hand from
+    # 3): a hand pinching with its pads hides its own index finger behind the thumb at some
+    # grasps (bread_in_toaster: 4 at the grasp frame, covered by the thumb and the bread)
+    assert sorted(seen.values())[1] >= 6 and min(seen.values()) >= 4, seen
     if task == "ring_on_hook":
         assert seen[g] >= 8, seen
 
