@@ -128,6 +128,26 @@ def test_plot_maps_png(scenes, tmp_path):
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 5
 
 
+def test_plotted_pairs_are_the_transfers_side_gated_pairs(scenes):
+    """The plot and the transfer pair points the same way: thumb points with the thumb-side pad only,
+    index / middle points with the finger-side pad only, the fingertip contacts with the pad centres."""
+    from pipeline.grasp.gripper_surface import fetch_gripper_surface
+    from pipeline.grasp.hand_surface import hand_map
+    from pipeline.grasp.trajectory import TransferConfig, hand_sides, pair_points
+
+    track = _track(scenes[0][0])
+    cfg, g = TransferConfig(), fetch_gripper_surface()
+    hm = hand_map(track.keypoints[18:23], track.side[18:23], None, cfg.hand)
+    pairs = pair_points(hm, g, cfg.correspondence)
+    side = hand_sides(hm.map.part)
+    side = np.broadcast_to(side, pairs.shape[:1] + side.shape[-1:])
+    f, j = np.nonzero(pairs >= 0)
+    assert len(f) >= 5 * 2 * cfg.correspondence.min_pairs_per_side
+    assert np.all(side[f, pairs[f, j]] == g.side[j])
+    anchors = np.flatnonzero(hm.anchor)
+    assert np.all(pairs[:, -2:] == anchors[None])
+
+
 # ----------------------------------------------------------------------------- accuracy
 
 def test_synthetic_accuracy_and_baseline(scenes):

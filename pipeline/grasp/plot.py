@@ -1,9 +1,13 @@
 """A PNG of the UGCS maps, for a person to check that thumb and fingers land where they should.
 
 Three panels, each the (φ, λ) square (φ across, λ up): the hand's interior points coloured by
-part, the Fetch pads' points coloured by side, and both with the correspondences drawn as lines.
-The thumb (red) should sit over the gripper's thumb-side pad (φ ≈ 0.25, orange) and the index
-(green) / middle (blue) over the finger-side pad (φ ≈ 0.75, cyan).
+part, the Fetch pads' points coloured by side, and both with the correspondences the transfer
+uses drawn as lines, coloured by the pad they end on. The thumb (red) should sit over the
+gripper's thumb-side pad (φ ≈ 0.25, orange) and the index (green) / middle (blue) over the
+finger-side pad (φ ≈ 0.75, cyan). The pairing is side-gated (thumb points pair with the
+thumb-side pad only, index/middle with the finger side): hand points that may pair with no pad
+(palm, ring, pinky) are drawn hollow, and the two fingertip contacts paired with the pad centres
+by construction are ringed.
 """
 from __future__ import annotations
 
@@ -18,9 +22,11 @@ COLOURS = ((150, 150, 150), (230, 40, 40), (40, 190, 40), (50, 90, 240), (200, 1
 
 
 def plot_maps(hand_coords, hand_part, gripper_coords, gripper_part, pairs=None, size: int = 360,
-              title: str = "") -> np.ndarray:
+              title: str = "", hand_side=None, anchors=()) -> np.ndarray:
     """RGB image (H, 3 size + margins, 3) uint8 of the two maps; ``pairs`` (G,) hand index per
-    gripper point (-1: none) draws the correspondences."""
+    gripper point (-1: none) draws the correspondences. ``hand_side`` (N,): -1 / +1 / 0 side
+    labels of the hand points (0: pairs with no pad, drawn hollow); ``anchors``: hand indices of
+    the fixed fingertip contacts (ringed)."""
     hc = np.asarray(hand_coords, dtype=np.float64)
     gc = np.asarray(gripper_coords, dtype=np.float64)
     m, top = 30, 50
@@ -45,11 +51,17 @@ def plot_maps(hand_coords, hand_part, gripper_coords, gripper_part, pairs=None, 
     if pairs is not None:
         for j, i in enumerate(np.asarray(pairs)):
             if i >= 0 and ok[i]:
-                cv2.line(img, xy(hc[i], 2), xy(gc[j], 2), (120, 120, 120), 1, cv2.LINE_AA)
+                col = tuple(int(0.6 * c + 0.4 * 255) for c in COLOURS[int(gripper_part[j])])
+                cv2.line(img, xy(hc[i], 2), xy(gc[j], 2), col, 1, cv2.LINE_AA)
+    gated = np.zeros(len(hc), bool) if hand_side is None else np.asarray(hand_side) == 0
     for i in np.flatnonzero(ok):
         col = COLOURS[int(hand_part[i])]
         for panel in (0, 2):
-            cv2.circle(img, xy(hc[i], panel), 2, col, -1, cv2.LINE_AA)
+            cv2.circle(img, xy(hc[i], panel), 2, col, 1 if gated[i] else -1, cv2.LINE_AA)
+    for i in anchors:
+        if ok[i]:
+            for panel in (0, 2):
+                cv2.circle(img, xy(hc[i], panel), 6, (0, 0, 0), 1, cv2.LINE_AA)
     for j in range(len(gc)):
         col = COLOURS[int(gripper_part[j])]
         for panel in (1, 2):
@@ -66,19 +78,21 @@ def plot_maps(hand_coords, hand_part, gripper_coords, gripper_part, pairs=None, 
 
 def plot_frame_maps(hands, frame: int, config=None, gripper=None) -> np.ndarray:
     """The maps of one frame of a :class:`~pipeline.grasp.io.HandTrack`, with correspondences."""
-    from .correspondence import mutual_nearest
     from .gripper_surface import fetch_gripper_surface
     from .hand_surface import hand_map
-    from .trajectory import TransferConfig
+    from .trajectory import TransferConfig, hand_sides, pair_points
 
     config = config or TransferConfig()
     gripper = gripper or fetch_gripper_surface()
     sl = slice(frame, frame + 1)
     verts = hands.vertices[sl] if (config.use_mesh and hands.vertices is not None) else None
     hm = hand_map(hands.keypoints[sl], hands.side[sl], verts, config.hand)
-    corr = mutual_nearest(hm.map.coords, hm.map.mask, gripper.coords, config.correspondence)
+    pairs = pair_points(hm, gripper, config.correspondence)[0]  # the pairs the transfer uses
     part = hm.map.part if hm.map.part.ndim == 1 else hm.map.part[0]
     hc = np.where(hm.map.mask[0][:, None], hm.map.coords[0], np.nan)
+    side = hand_sides(part) if config.correspondence.by_side else None
+    anchors = np.flatnonzero(hm.anchor) if hm.anchor is not None else ()
+    gating = "side-gated" if config.correspondence.by_side else "not side-gated"
     title = (f"frame {frame}: {int(hm.map.mask[0].sum())} interior hand points, "
-             f"{int(corr.count()[0])} correspondences, aperture {hm.aperture[0] * 100:.1f} cm")
-    return plot_maps(hc, part, gripper.coords, gripper.part, corr.hand_index[0], title=title)
+             f"{int((pairs >= 0).sum())} correspondences ({gating}), aperture {hm.aperture[0] * 100:.1f} cm")
+    return plot_maps(hc, part, gripper.coords, gripper.part, pairs, title=title, hand_side=side, anchors=anchors)

@@ -87,6 +87,28 @@ def hand_sides(part: np.ndarray) -> np.ndarray:
     return np.where(part == THUMB, -1, np.where((part == INDEX) | (part == MIDDLE), 1, 0))
 
 
+def pair_points(hm: HandMap, gripper: GripperSurface, config: CorrespondenceConfig,
+                ok: np.ndarray | None = None) -> np.ndarray:
+    """Hand point index (F, G) paired with each gripper point (-1: none), as the transfer uses
+    them: side-gated mutual nearest neighbours in UGCS (``config.by_side``), the two fingertip
+    contacts paired with the two pad centres. ``ok`` (F,): frames to pair (default all)."""
+    ok = np.ones(len(hm.map.mask), dtype=bool) if ok is None else np.asarray(ok, dtype=bool)
+    sides = (hand_sides(hm.map.part), gripper.side) if config.by_side else (None, None)
+    mask = hm.map.mask & ok[:, None]
+    anchors = np.flatnonzero(hm.anchor) if hm.anchor is not None else np.zeros(0, dtype=int)
+    n_c = gripper.num_points - gripper.centres if gripper.centres and anchors.size == 2 else gripper.num_points
+    if n_c < gripper.num_points:
+        # the two pad contacts pair with the two pad centres by construction (equal coordinates);
+        # the rest by mutual nearest neighbours (a tie must not decide the anchors' partners)
+        mask[:, anchors] = False
+        sides = (sides[0], None if sides[1] is None else sides[1][:n_c])
+    hand_index = mutual_nearest(hm.map.coords, mask, gripper.coords[:n_c], config, *sides).hand_index
+    if n_c < gripper.num_points:
+        fixed = np.where(hm.map.mask[:, anchors] & ok[:, None], anchors[None], -1)
+        hand_index = np.concatenate([hand_index, fixed], axis=1)
+    return hand_index
+
+
 def _gather_pairs(hm: HandMap, corr_idx: np.ndarray, gripper: GripperSurface,
                   cfg: CorrespondenceConfig | None = None):
     """Hand partner of each gripper point in {s} (F, G, 3), validity (F, G), weight (F, G) and
@@ -144,20 +166,7 @@ def transfer(hands: HandTrack, config: TransferConfig = TransferConfig(),
                      f"> {config.max_aperture * 100:.1f} cm")
     ok &= ~too_open
 
-    sides = (hand_sides(hm.map.part), gripper.side) if config.correspondence.by_side else (None, None)
-    mask = hm.map.mask & ok[:, None]
-    anchors = np.flatnonzero(hm.anchor) if hm.anchor is not None else np.zeros(0, dtype=int)
-    n_c = gripper.num_points - gripper.centres if gripper.centres and anchors.size == 2 else gripper.num_points
-    if n_c < gripper.num_points:
-        # the two pad contacts pair with the two pad centres by construction (equal coordinates);
-        # the rest by mutual nearest neighbours (a tie must not decide the anchors' partners)
-        mask[:, anchors] = False
-        sides = (sides[0], None if sides[1] is None else sides[1][:n_c])
-    corr = mutual_nearest(hm.map.coords, mask, gripper.coords[:n_c], config.correspondence, *sides)
-    hand_index = corr.hand_index
-    if n_c < gripper.num_points:
-        fixed = np.where(hm.map.mask[:, anchors] & ok[:, None], anchors[None], -1)
-        hand_index = np.concatenate([hand_index, fixed], axis=1)
+    hand_index = pair_points(hm, gripper, config.correspondence, ok)
     h_s, valid, weight, offset = _gather_pairs(hm, hand_index, gripper, config.correspondence)
     n_thumb = (valid & (gripper.side < 0)[None]).sum(-1)
     n_finger = (valid & (gripper.side > 0)[None]).sum(-1)
