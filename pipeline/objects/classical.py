@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .rigid import PointMap, RigidModel, build_model, flow_motion, icp, model_box, render
 from .types import ObjectTrack, Prompt, mask_box
 
 log = logging.getLogger(__name__)
@@ -54,6 +55,10 @@ class ClassicalConfig:
     radius_margin: float = 1.2  # object pixels lie within this x the first mask's 3D radius of its centre
     radius_pad_m: float = 0.01  # [m] ... plus this
     geometric_union: bool = False  # add above-support pixels near the object that GrabCut dropped
+    rigid: bool = True  # track a rigid 3D model of the object (needs depth and K), see .rigid
+    rigid_depth_tol_m: float = 0.015  # [m] a model pixel is the object where the sensor sees its depth within this
+    rigid_min_inliers: float = 0.15  # an ICP with fewer visible model points matched keeps the flow prior
+    rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (new faces, edges)
 
 
 @dataclasses.dataclass
@@ -260,10 +265,13 @@ class ClassicalSegmenter:
         last: dict[str, np.ndarray | None] = {n: None for n in names}
         planes: dict[str, SupportPlane | None] = {}
         radius: dict[str, float | None] = {}
+        models: dict[str, RigidModel | None] = {n: None for n in names}
         prev_gray = None
+        pm_prev: PointMap | None = None
         for i, (rgb, depth_m) in enumerate(frames):
             H, W = rgb.shape[:2]
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            pm = PointMap(depth_m, K) if (c.rigid and depth_m is not None and K is not None) else None
             occ = occluders(i) if occluders is not None else None
             if occ is not None and c.occluder_dilate_px:
                 occ = cv2.dilate(occ.astype(np.uint8), _disk(c.occluder_dilate_px)).astype(bool)
@@ -286,8 +294,13 @@ class ClassicalSegmenter:
                                 mask = None
                             else:
                                 radius[name] = _radius(mask, depth_m, K)
+                                models[name] = build_model(mask, pm) if pm is not None else None
                         else:
                             msg = "lost: no mask since an earlier frame"
+                    elif models[name] is not None and pm is not None:
+                        mask, msg = self._step_rigid(rgb, pm, pm_prev, K, last[name], flow, planes.get(name),
+                                                     taken if occ is None else taken | occ, radius.get(name),
+                                                     models[name])
                     else:
                         mask, msg = self._step(rgb, depth_m, K, last[name], flow, planes.get(name),
                                                taken if occ is None else taken | occ, radius.get(name))
@@ -301,6 +314,7 @@ class ClassicalSegmenter:
                 tracks[name].messages.append(msg)
                 scores[name].append(0.0 if mask is None else (0.5 if msg else 1.0))
             prev_gray = gray
+            pm_prev = pm
             if progress is not None:
                 progress(i)
         for n in names:
@@ -372,6 +386,83 @@ class ClassicalSegmenter:
             if exclude is not None:
                 out &= ~exclude
             return out, f"mask area jumped ({last_area} -> {area} px): carried mask used"
+        out = np.zeros((H, W), bool)
+        out[y0:y1, x0:x1] = m
+        return out, msg
+
+
+    def _step_rigid(self, rgb, pm: PointMap, pm_prev: PointMap | None, K, prev: np.ndarray, flow, plane,
+                    exclude, radius: float | None, model: RigidModel) -> tuple[np.ndarray, str]:
+        """One frame with the rigid model: flow prior -> ICP -> rendered prior -> GrabCut refinement."""
+        c = self.config
+        H, W = rgb.shape[:2]
+        msg = ""
+        T0 = model.T
+        if flow is not None and pm_prev is not None:
+            D, _ = flow_motion(flow, prev, pm_prev, pm, exclude)
+            if D is not None:
+                T0 = D @ model.T
+        T, frac, rms = icp(model, T0, pm, exclude)
+        if frac < c.rigid_min_inliers or not np.isfinite(rms):
+            T = T0
+            msg = f"rigid model: ICP matched {frac:.0%} of the visible model (flow prior used)"
+        model.T, model.inlier_frac, model.rms = T, frac, rms
+        box = model_box(model, K, (H, W))
+        if box is None:
+            return prev, "kept the last mask (the model is out of view)"
+        roi = _roi(box, (H, W), c.roi_margin_px)
+        x0, y0, x1, y1 = roi
+        zm, foot = render(model, K, roi, (H, W))
+        z = pm.z[y0:y1, x0:x1]
+        valid = pm.valid[y0:y1, x0:x1]
+        tol = c.rigid_depth_tol_m
+        occluded = foot & valid & (z < zm - tol)
+        behind = foot & valid & (z > zm + tol)
+        vis = foot & ~occluded & ~behind
+        ex = exclude[y0:y1, x0:x1] if exclude is not None else None
+        if ex is not None:
+            vis &= ~ex
+        above, support = _above(pm.z, K, plane, roi, c) if plane is not None else (None, None)
+        far = None
+        if radius is not None:
+            p_roi = prev[y0:y1, x0:x1] if vis.sum() < 20 else vis
+            far = _outside_sphere(pm.z, K, roi, p_roi, c.radius_margin * radius + c.radius_pad_m)
+        m = vis.copy()
+        if c.rigid_grabcut:
+            labels = np.full(vis.shape, cv2.GC_BGD, np.uint8)
+            band = cv2.dilate(foot.astype(np.uint8), _disk(c.band_px)).astype(bool)
+            labels[band] = cv2.GC_PR_BGD
+            if above is not None:
+                grow = band & above & ~foot
+                if far is not None:
+                    grow &= ~far
+                labels[grow] = cv2.GC_PR_FGD
+            labels[vis] = cv2.GC_PR_FGD
+            core = cv2.erode(vis.astype(np.uint8), _disk(c.erode_px)).astype(bool)
+            labels[core] = cv2.GC_FGD
+            labels[occluded] = cv2.GC_BGD
+            if support is not None:
+                labels[support & ~core] = cv2.GC_BGD
+            if far is not None:
+                labels[far] = cv2.GC_BGD
+            if ex is not None:
+                labels[ex] = cv2.GC_BGD
+            bgr = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
+            g = _grabcut(bgr, labels, c.grabcut_iters_track)
+            if g is not None:
+                m = g
+        if above is not None:
+            m &= above | ~valid | vis
+        m &= ~occluded
+        if ex is not None:
+            m &= ~ex
+        if far is not None:
+            m &= ~far
+        if vis.any():
+            m = _keep_overlapping(m, vis)
+        area = int(m.sum())
+        if area < c.min_area_px:
+            return prev if exclude is None else prev & ~exclude, "rigid model: nothing visible, last mask kept"
         out = np.zeros((H, W), bool)
         out[y0:y1, x0:x1] = m
         return out, msg

@@ -1,0 +1,275 @@
+"""A rigid 3D model of a segmented object, tracked through RGB-D frames (for :mod:`.classical`).
+
+The model is the object's masked depth points (and their normals) of the frame where it was
+segmented, back-projected with K, in that frame's camera coordinates; ``T`` [4x4] moves it into
+the current frame's camera coordinates. Each frame:
+
+1. **Flow prior.** Dense optical flow pairs pixels of the current frame with pixels of the last
+   mask; lifted to 3D by both frames' depth, they give the frame-to-frame rigid motion
+   (RANSAC + Kabsch, :func:`flow_motion`).
+2. **ICP.** Projective point-to-plane ICP of the model against the current depth
+   (:func:`icp`), robust (Huber), damped towards the flow prior so that directions the
+   geometry leaves free (a flat plate sliding in its plane) stay where the flow put them;
+   pixels of occluders (the hand, other objects) give no correspondences.
+3. **Render.** The moved model's z-buffer (:func:`render`); a model pixel is the object where
+   the sensor sees the model's depth (within a tolerance), and occluded where it sees something
+   nearer (the hand in front): the prior mask is never eroded by a frame's occlusion, and
+   comes back whole when the occluder leaves.
+
+Points are float64 metres in the camera optical frame (x right, y down, z forward).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+
+@dataclasses.dataclass
+class RigidModel:
+    """``X`` (N, 3) model points and ``n`` (N, 3) unit normals (towards the camera that saw them)
+    in the model frame; ``T`` (4, 4) the model frame in the current camera frame; ``ref_z`` [m]
+    the median depth the model was seen at (its point spacing is about one pixel there)."""
+
+    X: np.ndarray
+    n: np.ndarray
+    T: np.ndarray
+    ref_z: float
+    inlier_frac: float = 1.0  # of the last ICP: the visible model points with a correspondence
+    rms: float = 0.0  # [m] of the last ICP's inliers
+
+    @property
+    def centre(self) -> np.ndarray:
+        return self.T[:3, :3] @ np.median(self.X, axis=0) + self.T[:3, 3]
+
+
+class PointMap:
+    """A frame's depth back-projected once: ``P`` (H, W, 3) [m], ``valid`` (H, W)."""
+
+    def __init__(self, depth_m: np.ndarray, K: np.ndarray):
+        H, W = depth_m.shape
+        self.K = K
+        self.shape = (H, W)
+        z = depth_m.astype(np.float64)
+        xn = (np.arange(W) - K[0, 2]) / K[0, 0]
+        yn = (np.arange(H) - K[1, 2]) / K[1, 1]
+        self.P = np.stack([xn[None, :] * z, yn[:, None] * z, z], axis=-1)
+        self.valid = z > 0
+        self.z = z
+
+    def normals_at(self, ys: np.ndarray, xs: np.ndarray, max_jump: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) unit normals (towards the camera) from central differences, and an ok flag."""
+        H, W = self.shape
+        xl, xr = np.clip(xs - 1, 0, W - 1), np.clip(xs + 1, 0, W - 1)
+        yu, yd = np.clip(ys - 1, 0, H - 1), np.clip(ys + 1, 0, H - 1)
+        dx = self.P[ys, xr] - self.P[ys, xl]
+        dy = self.P[yd, xs] - self.P[yu, xs]
+        nrm = np.cross(dx, dy)
+        ln = np.linalg.norm(nrm, axis=1)
+        ok = (self.valid[ys, xl] & self.valid[ys, xr] & self.valid[yu, xs] & self.valid[yd, xs]
+              & (np.abs(dx[:, 2]) < max_jump) & (np.abs(dy[:, 2]) < max_jump) & (ln > 1e-12))
+        nrm = nrm / np.maximum(ln, 1e-12)[:, None]
+        P = self.P[ys, xs]
+        flip = np.einsum("ij,ij->i", nrm, P) > 0
+        nrm[flip] *= -1
+        return nrm, ok
+
+
+def build_model(mask: np.ndarray, pm: PointMap, max_points: int = 20000, seed: int = 0) -> RigidModel | None:
+    """The model from a mask's valid-depth pixels (None with fewer than 50)."""
+    ys, xs = np.nonzero(mask & pm.valid)
+    if len(xs) < 50:
+        return None
+    nrm, ok = pm.normals_at(ys, xs)
+    ys, xs, nrm = ys[ok], xs[ok], nrm[ok]
+    if len(xs) < 50:
+        return None
+    if len(xs) > max_points:
+        sel = np.random.default_rng(seed).choice(len(xs), max_points, replace=False)
+        ys, xs, nrm = ys[sel], xs[sel], nrm[sel]
+    X = pm.P[ys, xs]
+    return RigidModel(X, nrm, np.eye(4), float(np.median(X[:, 2])))
+
+
+def _project(P: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    z = np.maximum(P[:, 2], 1e-6)
+    return P[:, 0] / z * K[0, 0] + K[0, 2], P[:, 1] / z * K[1, 1] + K[1, 2]
+
+
+def kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The rigid T (4x4) minimising sum |T·A - B|² (rows are points)."""
+    ca, cb = A.mean(axis=0), B.mean(axis=0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cb - R @ ca
+    return T
+
+
+def flow_motion(flow: np.ndarray, prev_mask: np.ndarray, pm_prev: PointMap, pm: PointMap,
+                exclude: np.ndarray | None, max_pairs: int = 1000, iters: int = 64,
+                inlier_m: float = 0.008, seed: int = 0) -> tuple[np.ndarray | None, int]:
+    """Rigid motion (4x4, previous camera -> current camera coordinates of the object) from the
+    backward ``flow`` (current pixel + flow = previous pixel) of the pixels landing in
+    ``prev_mask``; (None, pairs) when fewer than 30 pairs or inliers."""
+    H, W = prev_mask.shape
+    ys, xs = np.nonzero(cv2.dilate(prev_mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool) & pm.valid)
+    if exclude is not None:
+        keep = ~exclude[ys, xs]
+        ys, xs = ys[keep], xs[keep]
+    if len(xs) == 0:
+        return None, 0
+    qx = np.rint(xs + flow[ys, xs, 0]).astype(np.int64)
+    qy = np.rint(ys + flow[ys, xs, 1]).astype(np.int64)
+    inside = (qx >= 0) & (qx < W) & (qy >= 0) & (qy < H)
+    ys, xs, qx, qy = ys[inside], xs[inside], qx[inside], qy[inside]
+    keep = prev_mask[qy, qx] & pm_prev.valid[qy, qx]
+    ys, xs, qx, qy = ys[keep], xs[keep], qx[keep], qy[keep]
+    n = len(xs)
+    if n < 30:
+        return None, n
+    rng = np.random.default_rng(seed)
+    if n > max_pairs:
+        sel = rng.choice(n, max_pairs, replace=False)
+        ys, xs, qx, qy = ys[sel], xs[sel], qx[sel], qy[sel]
+        n = max_pairs
+    A, B = pm_prev.P[qy, qx], pm.P[ys, xs]
+    best, best_count = None, 0
+    for _ in range(iters):
+        idx = rng.choice(n, 3, replace=False)
+        a = A[idx]
+        if np.linalg.norm(np.cross(a[1] - a[0], a[2] - a[0])) < 1e-6:
+            continue
+        T = kabsch(a, B[idx])
+        inl = np.linalg.norm(A @ T[:3, :3].T + T[:3, 3] - B, axis=1) < inlier_m
+        c = int(inl.sum())
+        if c > best_count:
+            best, best_count = inl, c
+    if best is None or best_count < max(30, 0.2 * n):
+        return None, n
+    T = kabsch(A[best], B[best])
+    inl = np.linalg.norm(A @ T[:3, :3].T + T[:3, 3] - B, axis=1) < inlier_m
+    if inl.sum() >= 30:
+        T = kabsch(A[inl], B[inl])
+    return T, n
+
+
+def _exp_se3(xi: np.ndarray) -> np.ndarray:
+    """(ω, τ) -> 4x4 (rotation by Rodrigues, translation τ applied after)."""
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(xi[:3].reshape(3, 1))[0]
+    T[:3, 3] = xi[3:]
+    return T
+
+
+def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | None,
+        iters: int = 10, max_points: int = 1500, dist0_m: float = 0.03, dist1_m: float = 0.01,
+        huber_m: float = 0.004, damping: float = 0.05, seed: int = 0) -> tuple[np.ndarray, float, float]:
+    """Projective point-to-plane ICP of ``model`` from ``T0``; (T, inlier fraction, rms [m]).
+
+    The correspondence distance shrinks from ``dist0_m`` to ``dist1_m``; ``damping`` (a fraction
+    of the inlier count, per unit translation [m] and per unit rotation at 0.1 m) pulls towards
+    ``T0`` so that directions the geometry does not constrain stay at the prior."""
+    K = pm.K
+    H, W = pm.shape
+    rng = np.random.default_rng(seed)
+    N = len(model.X)
+    sel = rng.choice(N, max_points, replace=False) if N > max_points else np.arange(N)
+    X, nX = model.X[sel], model.n[sel]
+    T = T0.copy()
+    xi_acc = np.zeros(6)
+    frac, rms = 0.0, 0.0
+    for it in range(iters):
+        R, t = T[:3, :3], T[:3, 3]
+        P = X @ R.T + t
+        nP = nX @ R.T
+        facing = np.einsum("ij,ij->i", nP, P) < 0
+        u, v = _project(P, K)
+        ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+        vis = facing & (P[:, 2] > 0.05) & (ui >= 1) & (ui < W - 1) & (vi >= 1) & (vi < H - 1)
+        nvis = int(vis.sum())
+        if nvis < 20:
+            return T, 0.0, float("inf")
+        idx = np.nonzero(vis)[0]
+        ui, vi = ui[idx], vi[idx]
+        ok = pm.valid[vi, ui]
+        if exclude is not None:
+            ok &= ~exclude[vi, ui]
+        idx, ui, vi = idx[ok], ui[ok], vi[ok]
+        Q = pm.P[vi, ui]
+        Pi = P[idx]
+        dmax = dist0_m + (dist1_m - dist0_m) * min(it / max(iters - 3, 1), 1.0)
+        d = np.linalg.norm(Pi - Q, axis=1)
+        nq, nok = pm.normals_at(vi, ui)
+        good = (d < dmax) & nok & (np.einsum("ij,ij->i", nq, nP[idx]) > 0.5)
+        ng = int(good.sum())
+        frac = ng / max(nvis, 1)
+        if ng < 20:
+            return T, frac, float("inf")
+        Pi, Q, nq = Pi[good], Q[good], nq[good]
+        r = np.einsum("ij,ij->i", nq, Pi - Q)
+        rms = float(np.sqrt(np.mean(r ** 2)))
+        w = np.where(np.abs(r) < huber_m, 1.0, huber_m / np.maximum(np.abs(r), 1e-12))
+        J = np.hstack([np.cross(Pi, nq), nq])  # d r / d(ω, τ) for P -> P + ω×P + τ
+        A = (J * w[:, None]).T @ J
+        b = -(J * w[:, None]).T @ r
+        lam = damping * ng * np.array([0.01, 0.01, 0.01, 1.0, 1.0, 1.0])
+        A += np.diag(lam)
+        b -= lam * xi_acc
+        try:
+            dxi = np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            break
+        T = _exp_se3(dxi) @ T
+        xi_acc += dxi
+        if np.linalg.norm(dxi[:3]) < 1e-4 and np.linalg.norm(dxi[3:]) < 1e-4:
+            break
+    return T, frac, rms
+
+
+def render(model: RigidModel, K: np.ndarray, roi, shape) -> tuple[np.ndarray, np.ndarray]:
+    """The moved model's depth (ROI-sized, 0 where no model) and footprint, from its points
+    splatted in a z-buffer and closed by the point spacing at the current depth."""
+    x0, y0, x1, y1 = roi
+    h, w = y1 - y0, x1 - x0
+    R, t = model.T[:3, :3], model.T[:3, 3]
+    P = model.X @ R.T + t
+    nP = model.n @ R.T
+    keep = (P[:, 2] > 0.05) & (np.einsum("ij,ij->i", nP, P) < 0)
+    P = P[keep]
+    zbuf = np.full((h, w), np.inf)
+    if len(P) == 0:
+        return np.zeros((h, w)), np.zeros((h, w), bool)
+    u, v = _project(P, K)
+    ui, vi = np.rint(u).astype(np.int64) - x0, np.rint(v).astype(np.int64) - y0
+    ins = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    np.minimum.at(zbuf, (vi[ins], ui[ins]), P[ins, 2])
+    hit = np.isfinite(zbuf)
+    scale = model.ref_z / max(float(np.median(P[:, 2])), 1e-3)
+    r = int(np.clip(np.ceil(scale), 1, 6))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    foot = cv2.morphologyEx(hit.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+    z = np.where(hit, zbuf, 1e3).astype(np.float32)
+    for _ in range(r):  # fill the closed holes with their nearest neighbours' depth
+        z = np.where(hit, z, cv2.erode(z, np.ones((3, 3), np.uint8)))
+        hit = hit | (z < 1e3 - 1)
+    z = np.where(foot & (z < 1e3 - 1), z, 0.0).astype(np.float64)
+    return z, foot & (z > 0)
+
+
+def model_box(model: RigidModel, K: np.ndarray, shape) -> tuple[float, float, float, float] | None:
+    """The image box of the moved model's points (clipped to the image); None when none is in view."""
+    H, W = shape
+    P = model.X @ model.T[:3, :3].T + model.T[:3, 3]
+    P = P[P[:, 2] > 0.05]
+    if len(P) == 0:
+        return None
+    u, v = _project(P, K)
+    x0, x1 = max(float(u.min()) - 1, 0.0), min(float(u.max()) + 2, float(W))
+    y0, y1 = max(float(v.min()) - 1, 0.0), min(float(v.max()) + 2, float(H))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return x0, y0, x1, y1
