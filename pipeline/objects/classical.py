@@ -30,7 +30,19 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from .rigid import PointMap, RigidModel, build_model, flow_motion, icp, model_box, render
+from .rigid import (
+    PointMap,
+    RigidModel,
+    build_model,
+    colour_distance,
+    flow_motion,
+    icp,
+    model_box,
+    nearest_colour,
+    remember_occluder,
+    render,
+    to_lab,
+)
 from .types import ObjectTrack, Prompt, mask_box
 
 log = logging.getLogger(__name__)
@@ -58,6 +70,13 @@ class ClassicalConfig:
     rigid: bool = True  # track a rigid 3D model of the object (needs depth and K), see .rigid
     rigid_depth_tol_m: float = 0.015  # [m] a model pixel is the object where the sensor sees its depth within this
     rigid_min_inliers: float = 0.15  # an ICP with fewer visible model points matched keeps the flow prior
+    rigid_colour_tol: float = 25.0  # a model pixel whose colour is farther than this (CIE Lab, L weighted 1/3) from the model's is not the object (0: off)
+    rigid_colour_win_px: int = 2  # [px] ... from every model colour within this of the pixel
+    rigid_colour_min: float = 6.0  # a pixel this close to the model's colour is the object whatever else
+    rigid_colour_ratio: float = 0.7  # ... else it is an occluder if this x nearer the colours seen in front
+    rigid_grow: bool = False  # above-support pixels around the rendered model start as probable foreground
+    rigid_refine: str = "checked"  # checked: GrabCut's mask unless it drops much of the model's; union: both
+    rigid_keep_frac: float = 0.6  # GrabCut's mask is refused when it keeps less than this of the model's
     rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (new faces, edges)
 
 
@@ -275,9 +294,11 @@ class ClassicalSegmenter:
             occ = occluders(i) if occluders is not None else None
             if occ is not None and c.occluder_dilate_px:
                 occ = cv2.dilate(occ.astype(np.uint8), _disk(c.occluder_dilate_px)).astype(bool)
-            flow = None
+            flow = flow_fwd = None
             if dis is not None and prev_gray is not None and any(m is not None for m in last.values()):
                 flow = dis.calc(gray, prev_gray, None)  # frame i -> i-1
+                if pm is not None and any(models.get(n) is not None for n in names):
+                    flow_fwd = dis.calc(prev_gray, gray, None)  # frame i-1 -> i, for the rigid models
             taken = np.zeros((H, W), bool)
             for name, prompt in prompts:
                 msg = ""
@@ -294,11 +315,11 @@ class ClassicalSegmenter:
                                 mask = None
                             else:
                                 radius[name] = _radius(mask, depth_m, K)
-                                models[name] = build_model(mask, pm) if pm is not None else None
+                                models[name] = build_model(mask, pm, rgb) if pm is not None else None
                         else:
                             msg = "lost: no mask since an earlier frame"
                     elif models[name] is not None and pm is not None:
-                        mask, msg = self._step_rigid(rgb, pm, pm_prev, K, last[name], flow, planes.get(name),
+                        mask, msg = self._step_rigid(rgb, pm, pm_prev, K, last[name], flow_fwd, planes.get(name),
                                                      taken if occ is None else taken | occ, radius.get(name),
                                                      models[name])
                     else:
@@ -397,22 +418,30 @@ class ClassicalSegmenter:
         c = self.config
         H, W = rgb.shape[:2]
         msg = ""
-        T0 = model.T
+        # the object stayed, kept its velocity, or moved as the flow says: ICP from each, the best wins
+        starts = [model.T]
+        if model.T_prev is not None:
+            starts.append(model.T @ np.linalg.inv(model.T_prev) @ model.T)
         if flow is not None and pm_prev is not None:
             D, _ = flow_motion(flow, prev, pm_prev, pm, exclude)
             if D is not None:
-                T0 = D @ model.T
-        T, frac, rms = icp(model, T0, pm, exclude)
+                starts.append(D @ model.T)
+        best = None
+        for T0 in starts:
+            T, frac, rms = icp(model, T0, pm, exclude)
+            if best is None or frac > best[1] + 0.02 or (abs(frac - best[1]) <= 0.02 and rms < best[2]):
+                best = (T, frac, rms, T0)
+        T, frac, rms, T0 = best
         if frac < c.rigid_min_inliers or not np.isfinite(rms):
-            T = T0
+            T = starts[-1]
             msg = f"rigid model: ICP matched {frac:.0%} of the visible model (flow prior used)"
-        model.T, model.inlier_frac, model.rms = T, frac, rms
+        model.T_prev, model.T, model.inlier_frac, model.rms = model.T, T, frac, rms
         box = model_box(model, K, (H, W))
         if box is None:
             return prev, "kept the last mask (the model is out of view)"
         roi = _roi(box, (H, W), c.roi_margin_px)
         x0, y0, x1, y1 = roi
-        zm, foot = render(model, K, roi, (H, W))
+        zm, foot, col = render(model, K, roi, (H, W))
         z = pm.z[y0:y1, x0:x1]
         valid = pm.valid[y0:y1, x0:x1]
         tol = c.rigid_depth_tol_m
@@ -420,6 +449,21 @@ class ClassicalSegmenter:
         behind = foot & valid & (z > zm + tol)
         vis = foot & ~occluded & ~behind
         ex = exclude[y0:y1, x0:x1] if exclude is not None else None
+        unlike = None
+        if col is not None:  # something else in front, at the object's depth (a finger touching it)
+            lab = to_lab(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
+            dcol = colour_distance(lab, col, foot, c.rigid_colour_win_px)
+            front = occluded if ex is None else (occluded | ex)
+            remember_occluder(model, lab[front])
+            unlike = vis & (dcol > c.rigid_colour_tol) if c.rigid_colour_tol > 0 else np.zeros_like(vis)
+            if model.occluder_lab is not None and len(model.occluder_lab) >= 30:
+                amb = vis & ~unlike & (dcol > c.rigid_colour_min)
+                if amb.any():  # looks more like what was in front than like the model there
+                    docc = nearest_colour(lab[amb], model.occluder_lab)
+                    a = np.zeros_like(vis)
+                    a[amb] = docc < c.rigid_colour_ratio * dcol[amb]
+                    unlike |= a
+            vis &= ~unlike
         if ex is not None:
             vis &= ~ex
         above, support = _above(pm.z, K, plane, roi, c) if plane is not None else (None, None)
@@ -427,12 +471,14 @@ class ClassicalSegmenter:
         if radius is not None:
             p_roi = prev[y0:y1, x0:x1] if vis.sum() < 20 else vis
             far = _outside_sphere(pm.z, K, roi, p_roi, c.radius_margin * radius + c.radius_pad_m)
+        self._debug = {"far": far if far is not None else np.zeros_like(vis), "z": z, "zm": zm, "valid": valid, "roi": roi, "foot": foot, "vis": vis.copy(), "occluded": occluded, "behind": behind,
+                       "unlike": unlike}
         m = vis.copy()
         if c.rigid_grabcut:
             labels = np.full(vis.shape, cv2.GC_BGD, np.uint8)
             band = cv2.dilate(foot.astype(np.uint8), _disk(c.band_px)).astype(bool)
             labels[band] = cv2.GC_PR_BGD
-            if above is not None:
+            if above is not None and c.rigid_grow:
                 grow = band & above & ~foot
                 if far is not None:
                     grow &= ~far
@@ -441,6 +487,8 @@ class ClassicalSegmenter:
             core = cv2.erode(vis.astype(np.uint8), _disk(c.erode_px)).astype(bool)
             labels[core] = cv2.GC_FGD
             labels[occluded] = cv2.GC_BGD
+            if unlike is not None:
+                labels[unlike] = cv2.GC_PR_BGD
             if support is not None:
                 labels[support & ~core] = cv2.GC_BGD
             if far is not None:
@@ -450,7 +498,11 @@ class ClassicalSegmenter:
             bgr = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
             g = _grabcut(bgr, labels, c.grabcut_iters_track)
             if g is not None:
-                m = g
+                if c.rigid_refine == "union":
+                    m = g | cv2.erode(vis.astype(np.uint8), _disk(2)).astype(bool)
+                elif (g & vis).sum() >= c.rigid_keep_frac * vis.sum():
+                    m = g
+        self._debug["grabcut"] = m.copy()
         if above is not None:
             m &= above | ~valid | vis
         m &= ~occluded
@@ -461,7 +513,10 @@ class ClassicalSegmenter:
         if vis.any():
             m = _keep_overlapping(m, vis)
         area = int(m.sum())
-        if area < c.min_area_px:
+        self._debug["final"] = m.copy()
+        if area < c.min_area_px and vis.sum() >= c.min_area_px:
+            m = vis
+        elif area < c.min_area_px:
             return prev if exclude is None else prev & ~exclude, "rigid model: nothing visible, last mask kept"
         out = np.zeros((H, W), bool)
         out[y0:y1, x0:x1] = m

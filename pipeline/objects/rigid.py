@@ -36,6 +36,9 @@ class RigidModel:
     n: np.ndarray
     T: np.ndarray
     ref_z: float
+    T_prev: np.ndarray | None = None  # the pose one frame before
+    lab: np.ndarray | None = None  # (N, 3) float32 CIE Lab colour of each point where it was seen
+    occluder_lab: np.ndarray | None = None  # (S, 3) Lab samples of what was seen in front of the model lately
     inlier_frac: float = 1.0  # of the last ICP: the visible model points with a correspondence
     rms: float = 0.0  # [m] of the last ICP's inliers
 
@@ -76,8 +79,14 @@ class PointMap:
         return nrm, ok
 
 
-def build_model(mask: np.ndarray, pm: PointMap, max_points: int = 20000, seed: int = 0) -> RigidModel | None:
-    """The model from a mask's valid-depth pixels (None with fewer than 50)."""
+def to_lab(rgb: np.ndarray) -> np.ndarray:
+    """uint8 RGB -> float32 CIE Lab (L in [0, 100])."""
+    return cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
+
+
+def build_model(mask: np.ndarray, pm: PointMap, rgb: np.ndarray | None = None, max_points: int = 20000,
+                seed: int = 0) -> RigidModel | None:
+    """The model from a mask's valid-depth pixels (None with fewer than 50), with their colours."""
     ys, xs = np.nonzero(mask & pm.valid)
     if len(xs) < 50:
         return None
@@ -89,7 +98,8 @@ def build_model(mask: np.ndarray, pm: PointMap, max_points: int = 20000, seed: i
         sel = np.random.default_rng(seed).choice(len(xs), max_points, replace=False)
         ys, xs, nrm = ys[sel], xs[sel], nrm[sel]
     X = pm.P[ys, xs]
-    return RigidModel(X, nrm, np.eye(4), float(np.median(X[:, 2])))
+    lab = to_lab(rgb[ys, xs][None])[0] if rgb is not None else None
+    return RigidModel(X, nrm, np.eye(4), float(np.median(X[:, 2])), lab=lab)
 
 
 def _project(P: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,24 +119,24 @@ def kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return T
 
 
-def flow_motion(flow: np.ndarray, prev_mask: np.ndarray, pm_prev: PointMap, pm: PointMap,
+def flow_motion(flow_fwd: np.ndarray, prev_mask: np.ndarray, pm_prev: PointMap, pm: PointMap,
                 exclude: np.ndarray | None, max_pairs: int = 1000, iters: int = 64,
                 inlier_m: float = 0.008, seed: int = 0) -> tuple[np.ndarray | None, int]:
     """Rigid motion (4x4, previous camera -> current camera coordinates of the object) from the
-    backward ``flow`` (current pixel + flow = previous pixel) of the pixels landing in
-    ``prev_mask``; (None, pairs) when fewer than 30 pairs or inliers."""
+    forward ``flow_fwd`` (previous pixel + flow = current pixel) of the last mask's pixels, lifted
+    to 3D by both frames' depth (RANSAC + Kabsch; pairs landing on ``exclude`` are left out);
+    (None, pairs) when fewer than 30 pairs or inliers."""
     H, W = prev_mask.shape
-    ys, xs = np.nonzero(cv2.dilate(prev_mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool) & pm.valid)
-    if exclude is not None:
-        keep = ~exclude[ys, xs]
-        ys, xs = ys[keep], xs[keep]
-    if len(xs) == 0:
+    qy, qx = np.nonzero(prev_mask & pm_prev.valid)
+    if len(qx) == 0:
         return None, 0
-    qx = np.rint(xs + flow[ys, xs, 0]).astype(np.int64)
-    qy = np.rint(ys + flow[ys, xs, 1]).astype(np.int64)
-    inside = (qx >= 0) & (qx < W) & (qy >= 0) & (qy < H)
+    xs = np.rint(qx + flow_fwd[qy, qx, 0]).astype(np.int64)
+    ys = np.rint(qy + flow_fwd[qy, qx, 1]).astype(np.int64)
+    inside = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
     ys, xs, qx, qy = ys[inside], xs[inside], qx[inside], qy[inside]
-    keep = prev_mask[qy, qx] & pm_prev.valid[qy, qx]
+    keep = pm.valid[ys, xs]
+    if exclude is not None:
+        keep &= ~exclude[ys, xs]
     ys, xs, qx, qy = ys[keep], xs[keep], qx[keep], qy[keep]
     n = len(xs)
     if n < 30:
@@ -230,9 +240,10 @@ def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | N
     return T, frac, rms
 
 
-def render(model: RigidModel, K: np.ndarray, roi, shape) -> tuple[np.ndarray, np.ndarray]:
-    """The moved model's depth (ROI-sized, 0 where no model) and footprint, from its points
-    splatted in a z-buffer and closed by the point spacing at the current depth."""
+def render(model: RigidModel, K: np.ndarray, roi, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The moved model's depth (ROI-sized, 0 where no model), footprint and Lab colour (None
+    without colours), from its points splatted in a z-buffer, closed by the point spacing at the
+    current depth."""
     x0, y0, x1, y1 = roi
     h, w = y1 - y0, x1 - x0
     R, t = model.T[:3, :3], model.T[:3, 3]
@@ -240,24 +251,39 @@ def render(model: RigidModel, K: np.ndarray, roi, shape) -> tuple[np.ndarray, np
     nP = model.n @ R.T
     keep = (P[:, 2] > 0.05) & (np.einsum("ij,ij->i", nP, P) < 0)
     P = P[keep]
+    lab = model.lab[keep] if model.lab is not None else None
     zbuf = np.full((h, w), np.inf)
     if len(P) == 0:
-        return np.zeros((h, w)), np.zeros((h, w), bool)
+        return np.zeros((h, w)), np.zeros((h, w), bool), None
     u, v = _project(P, K)
     ui, vi = np.rint(u).astype(np.int64) - x0, np.rint(v).astype(np.int64) - y0
     ins = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-    np.minimum.at(zbuf, (vi[ins], ui[ins]), P[ins, 2])
+    ui, vi, zi = ui[ins], vi[ins], P[ins, 2]
+    np.minimum.at(zbuf, (vi, ui), zi)
     hit = np.isfinite(zbuf)
     scale = model.ref_z / max(float(np.median(P[:, 2])), 1e-3)
     r = int(np.clip(np.ceil(scale), 1, 6))
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     foot = cv2.morphologyEx(hit.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+    col = None
+    if lab is not None:
+        col = np.zeros((h, w, 3), np.float32)
+        front = zi <= zbuf[vi, ui] + 1e-9  # the nearest point of each pixel
+        col[vi[front], ui[front]] = lab[ins][front]
     z = np.where(hit, zbuf, 1e3).astype(np.float32)
-    for _ in range(r):  # fill the closed holes with their nearest neighbours' depth
-        z = np.where(hit, z, cv2.erode(z, np.ones((3, 3), np.uint8)))
-        hit = hit | (z < 1e3 - 1)
+    one = np.ones((3, 3), np.uint8)
+    for _ in range(r):  # fill the closed holes from their nearest neighbours
+        zn = cv2.erode(z, one)
+        fill = ~hit & (zn < 1e3 - 1)
+        if col is not None and fill.any():  # ... and the mean colour of the filled ones
+            hf = hit.astype(np.float32)
+            csum = cv2.boxFilter(col * hf[..., None], -1, (3, 3), normalize=False)
+            cnt = cv2.boxFilter(hf, -1, (3, 3), normalize=False)
+            col[fill] = csum[fill] / np.maximum(cnt[fill], 1.0)[:, None]
+        z = np.where(hit, z, zn)
+        hit = hit | fill
     z = np.where(foot & (z < 1e3 - 1), z, 0.0).astype(np.float64)
-    return z, foot & (z > 0)
+    return z, foot & (z > 0), col
 
 
 def model_box(model: RigidModel, K: np.ndarray, shape) -> tuple[float, float, float, float] | None:
@@ -273,3 +299,44 @@ def model_box(model: RigidModel, K: np.ndarray, shape) -> tuple[float, float, fl
     if x1 <= x0 or y1 <= y0:
         return None
     return x0, y0, x1, y1
+
+
+def colour_distance(lab: np.ndarray, model_lab: np.ndarray, foot: np.ndarray, win: int = 2,
+                    w_L: float = 1.0 / 3.0) -> np.ndarray:
+    """Per pixel, the smallest Lab distance (lightness weighted ``w_L``: shading changes as the
+    object turns) between the observed colour and the rendered model colours within ``win`` px
+    (the pose is good to a pixel or two, the texture is not); inf outside the footprint."""
+    h, w = foot.shape
+    best = np.full((h, w), np.inf, np.float32)
+    pad = ((win, win), (win, win))
+    fp = np.pad(foot, pad)
+    cp = np.pad(model_lab, pad + ((0, 0),))
+    wv = np.array([w_L, 1.0, 1.0], np.float32)
+    for dy in range(-win, win + 1):
+        for dx in range(-win, win + 1):
+            f = fp[win + dy:win + dy + h, win + dx:win + dx + w]
+            c = cp[win + dy:win + dy + h, win + dx:win + dx + w]
+            d = np.sqrt((((lab - c) * wv) ** 2).sum(axis=-1))
+            best = np.where(f, np.minimum(best, d), best)
+    return best
+
+
+def nearest_colour(lab: np.ndarray, samples: np.ndarray, w_L: float = 1.0 / 3.0) -> np.ndarray:
+    """(M,) the distance from each of ``lab`` (M, 3) to the nearest of ``samples`` (S, 3), in the
+    metric of :func:`colour_distance`."""
+    wv = np.array([w_L, 1.0, 1.0], np.float32)
+    a, b = lab * wv, samples * wv
+    d2 = (a * a).sum(1)[:, None] - 2 * a @ b.T + (b * b).sum(1)[None, :]
+    return np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+
+
+def remember_occluder(model: RigidModel, lab: np.ndarray, keep: int = 400, seed: int = 0) -> None:
+    """Add Lab samples (M, 3) of pixels seen in front of the model; the newest ``keep`` are kept
+    (half of them from this frame at most)."""
+    if len(lab) == 0:
+        return
+    rng = np.random.default_rng(seed)
+    if len(lab) > keep // 2:
+        lab = lab[rng.choice(len(lab), keep // 2, replace=False)]
+    old = model.occluder_lab if model.occluder_lab is not None else np.zeros((0, 3), np.float32)
+    model.occluder_lab = np.concatenate([lab.astype(np.float32), old])[:keep]
