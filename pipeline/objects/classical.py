@@ -70,7 +70,7 @@ class ClassicalConfig:
     rigid: bool = True  # track a rigid 3D model of the object (needs depth and K), see .rigid
     rigid_depth_tol_m: float = 0.015  # [m] a model pixel is the object where the sensor sees its depth within this
     rigid_min_inliers: float = 0.15  # an ICP with fewer visible model points matched keeps the flow prior
-    rigid_colour_tol: float = 25.0  # a model pixel whose colour is farther than this (CIE Lab, L weighted 1/3) from the model's is not the object (0: off)
+    rigid_colour_tol: float = 0.0  # a model pixel whose colour is farther than this (CIE Lab, L weighted 1/3) from the model's is not the object (0: off)
     rigid_colour_win_px: int = 2  # [px] ... from every model colour within this of the pixel
     rigid_colour_min: float = 6.0  # a pixel this close to the model's colour is the object whatever else
     rigid_colour_ratio: float = 0.7  # ... else it is an occluder if this x nearer the colours seen in front
@@ -463,6 +463,13 @@ class ClassicalSegmenter:
                     a = np.zeros_like(vis)
                     a[amb] = docc < c.rigid_colour_ratio * dcol[amb]
                     unlike |= a
+            if unlike.any():  # only what joins something seen in front: a finger, not a stripe of texture
+                seeds = cv2.dilate(front.astype(np.uint8), _disk(2)).astype(bool)
+                n, lab_cc = cv2.connectedComponents(unlike.astype(np.uint8), connectivity=8)
+                hit = np.zeros(n, bool)
+                hit[np.unique(lab_cc[seeds & unlike])] = True
+                hit[0] = False
+                unlike = hit[lab_cc]
             vis &= ~unlike
         if ex is not None:
             vis &= ~ex
