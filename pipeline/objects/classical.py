@@ -41,6 +41,7 @@ from .rigid import (
     nearest_colour,
     remember_occluder,
     render,
+    search_shift,
     to_lab,
 )
 from .types import ObjectTrack, Prompt, mask_box
@@ -74,6 +75,8 @@ class ClassicalConfig:
     rigid_colour_win_px: int = 2  # [px] ... from every model colour within this of the pixel
     rigid_colour_min: float = 6.0  # a pixel this close to the model's colour is the object whatever else
     rigid_colour_ratio: float = 0.7  # ... else it is an occluder if this x nearer the colours seen in front
+    rigid_search_px: int = 48  # [px] a lost model is looked for by colour this far around (0: never)
+    rigid_search_below: float = 0.8  # ... when ICP matches less than this x its running fraction
     rigid_grow: bool = False  # above-support pixels around the rendered model start as probable foreground
     rigid_refine: str = "checked"  # checked: GrabCut's mask unless it drops much of the model's; union: both
     rigid_keep_frac: float = 0.6  # GrabCut's mask is refused when it keeps less than this of the model's
@@ -431,7 +434,15 @@ class ClassicalSegmenter:
             T, frac, rms = icp(model, T0, pm, exclude)
             if best is None or frac > best[1] + 0.02 or (abs(frac - best[1]) <= 0.02 and rms < best[2]):
                 best = (T, frac, rms, T0)
+        if c.rigid_search_px > 0 and (best[1] < c.rigid_search_below * model.frac_ref or not np.isfinite(best[2])):
+            T_s = search_shift(model, best[0], pm, rgb, c.rigid_search_px)  # lost: look around by colour
+            if T_s is not None:
+                T, frac, rms = icp(model, T_s, pm, exclude)
+                if frac > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref):  # found again
+                    best = (T, frac, rms, T_s)
         T, frac, rms, T0 = best
+        if np.isfinite(rms):
+            model.frac_ref = frac if model.frac_ref >= 1.0 else 0.9 * model.frac_ref + 0.1 * frac
         if frac < c.rigid_min_inliers or not np.isfinite(rms):
             T = starts[-1]
             msg = f"rigid model: ICP matched {frac:.0%} of the visible model (flow prior used)"

@@ -39,6 +39,7 @@ class RigidModel:
     T_prev: np.ndarray | None = None  # the pose one frame before
     lab: np.ndarray | None = None  # (N, 3) float32 CIE Lab colour of each point where it was seen
     occluder_lab: np.ndarray | None = None  # (S, 3) Lab samples of what was seen in front of the model lately
+    frac_ref: float = 1.0  # running mean of ICP's matched fraction (1 before the first)
     inlier_frac: float = 1.0  # of the last ICP: the visible model points with a correspondence
     rms: float = 0.0  # [m] of the last ICP's inliers
 
@@ -340,3 +341,50 @@ def remember_occluder(model: RigidModel, lab: np.ndarray, keep: int = 400, seed:
         lab = lab[rng.choice(len(lab), keep // 2, replace=False)]
     old = model.occluder_lab if model.occluder_lab is not None else np.zeros((0, 3), np.float32)
     model.occluder_lab = np.concatenate([lab.astype(np.float32), old])[:keep]
+
+
+def search_shift(model: RigidModel, T: np.ndarray, pm: PointMap, rgb: np.ndarray, search_px: int,
+                 w_L: float = 1.0 / 3.0) -> np.ndarray | None:
+    """Re-find a model that ICP lost (a fast move: a ring dropped onto its hook): the rendered
+    model's colours matched (masked squared difference, Lab) over ``search_px`` around where
+    pose ``T`` puts it; the best image shift, lifted to 3D with the depth found there, moves
+    ``T``. None when the model shows too little."""
+    K = pm.K
+    H, W = pm.shape
+    moved = dataclasses.replace(model, T=T)
+    box = model_box(moved, K, (H, W))
+    if box is None:
+        return None
+    tx0, ty0, tx1, ty1 = int(box[0]), int(box[1]), int(np.ceil(box[2])), int(np.ceil(box[3]))
+    zt, foot, col = render(moved, K, (tx0, ty0, tx1, ty1), (H, W))
+    if col is None or foot.sum() < 30:
+        return None
+    sx0, sy0 = max(tx0 - search_px, 0), max(ty0 - search_px, 0)
+    sx1, sy1 = min(tx1 + search_px, W), min(ty1 + search_px, H)
+    if sx1 - sx0 < tx1 - tx0 or sy1 - sy0 < ty1 - ty0:
+        return None
+    wv = np.array([w_L, 1.0, 1.0], np.float32)
+    img = to_lab(np.ascontiguousarray(rgb[sy0:sy1, sx0:sx1])) * wv
+    m3 = np.repeat(foot[..., None], 3, axis=2).astype(np.float32)
+    res = cv2.matchTemplate(img, np.ascontiguousarray(col * wv), cv2.TM_SQDIFF, mask=m3)
+    res = np.where(np.isfinite(res), res, np.inf)
+    dy, dx = np.unravel_index(int(np.argmin(res)), res.shape)
+    du, dv = sx0 + dx - tx0, sy0 + dy - ty0
+    if du == 0 and dv == 0:
+        return None
+    fy, fx = np.nonzero(foot)
+    ny, nx = fy + ty0 + dv, fx + tx0 + du
+    ok = pm.valid[ny, nx]
+    if ok.sum() < 20:
+        return None
+    dz = float(np.median(pm.z[ny[ok], nx[ok]] - zt[fy[ok], fx[ok]]))
+    c = moved.centre
+    u = c[0] / c[2] * K[0, 0] + K[0, 2] + du
+    v = c[1] / c[2] * K[1, 1] + K[1, 2] + dv
+    z = c[2] + dz
+    if z <= 0.05:
+        return None
+    c_new = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+    T_new = T.copy()
+    T_new[:3, 3] += c_new - c
+    return T_new
