@@ -47,6 +47,38 @@ def test_default_masks_track_the_moved_box_with_iou_0_8(move_box):
     assert ious[occluded].mean() >= 0.7
 
 
+@pytest.fixture(scope="module")
+def box_on_plate(tmp_path_factory):
+    from pipeline.synth import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("objects") / "box_on_plate"
+    generate("box_on_plate", 0, out, SynthConfig(frames=50, live_frames=2))
+    return out
+
+
+def test_default_masks_keep_the_lifted_box_and_the_plate_under_it_with_iou_0_8(box_on_plate):
+    """Two objects, prompts in understand's order: the box is lifted by the hand (which covers
+    it), carried and put down on the plate, which it then covers in part. Each object's mean
+    IoU over every frame >= 0.8: a mask that only shrinks under the hand (the 2D tracker before
+    the rigid model: box 0.69 on the 100-frame demo) fails this."""
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(box_on_plate), open_demo(box_on_plate / "demo")
+    names = truth.object_names
+    prompts = [(n, Prompt(box=mask_box(truth.mask("demo", 0, n)))) for n in names]
+    tracks = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
+                                        prompts, demo.K)
+    occluded = truth.demo["occlusion"][:, 0] > 0.1
+    assert occluded.sum() >= 5  # the hand does cover the box
+    for k, track in enumerate(tracks):
+        ious = np.array([iou(m, truth.mask("demo", i, track.name)) for i, m in enumerate(track.masks)])
+        assert ious.mean() >= 0.8, (track.name, ious.round(2))
+        assert ious[-5:].mean() >= 0.8, (track.name, ious.round(2))  # whole again once the hand has left
+    box = np.array([iou(m, truth.mask("demo", i, names[0])) for i, m in enumerate(tracks[0].masks)])
+    assert box[occluded].mean() >= 0.75, box.round(2)
+
+
 def test_click_prompt_segments_the_object(move_box):
     from pipeline.demo_store import open_demo
     from pipeline.synth.truth import load_truth

@@ -9,9 +9,21 @@ No learned model, CPU only (OpenCV):
    probable foreground (the largest connected blob of them, eroded, definite foreground),
    support pixels and everything outside the box background. Without depth, plain GrabCut
    from the box.
-3. **Tracking.** For each next frame the last mask is carried by dense optical flow (DIS,
-   backward flow, so the warp has no holes), then re-segmented by GrabCut seeded from it:
-   its eroded core definite foreground, the rest probable foreground, a band around it
+3. **Tracking with depth (default).** The first mask's depth points become a rigid 3D model
+   (:mod:`.rigid`). Each next frame its pose is found by point-to-plane ICP against the depth,
+   started from the last pose, a constant-velocity guess and the motion that the optical flow
+   of the last mask's pixels gives in 3D (the best match wins; a model ICP lost is looked for
+   by colour around its last place). The moved model is rendered: its pixels are the object
+   where the sensor sees the model's depth, an occluder where it sees something nearer (the
+   hand), or where a pixel joining such an occluder looks more like the colours seen in front
+   than like the model there (a finger touching the object). That prior does not erode under
+   the hand and is whole again when the hand leaves. GrabCut, seeded by it (the rendered
+   visible part probable foreground, its core definite, a band around the model probable
+   background; occluders, support, other objects and points far from the object background)
+   refines the edges. A still, unoccluded object seen as before keeps its last mask.
+4. **Tracking without depth** (or without a model). The last mask is carried by dense optical
+   flow (DIS, backward flow, so the warp has no holes), then re-segmented by GrabCut seeded
+   from it: its eroded core definite foreground, the rest probable foreground, a band around it
    probable background; support pixels, the given occluders (the hand's mask, from the hands
    stage) and the other objects' masks of that frame are background. The result keeps only
    above-support pixels (where depth is valid) and the blobs that overlap the carried mask.
@@ -70,17 +82,14 @@ class ClassicalConfig:
     geometric_union: bool = False  # add above-support pixels near the object that GrabCut dropped
     rigid: bool = True  # track a rigid 3D model of the object (needs depth and K), see .rigid
     rigid_depth_tol_m: float = 0.015  # [m] a model pixel is the object where the sensor sees its depth within this
-    rigid_min_inliers: float = 0.15  # an ICP with fewer visible model points matched keeps the flow prior
-    rigid_colour_tol: float = 0.0  # a model pixel whose colour is farther than this (CIE Lab, L weighted 1/3) from the model's is not the object (0: off)
-    rigid_colour_win_px: int = 2  # [px] ... from every model colour within this of the pixel
-    rigid_colour_min: float = 6.0  # a pixel this close to the model's colour is the object whatever else
-    rigid_colour_ratio: float = 0.7  # ... else it is an occluder if this x nearer the colours seen in front
+    rigid_min_inliers: float = 0.15  # an ICP that matches less of the visible model keeps its start pose
+    rigid_colour_min: float = 6.0  # a model pixel this close (CIE Lab, L / 3) to the model's colour is the object
+    rigid_colour_win_px: int = 2  # [px] ... to any model colour within this of the pixel
+    rigid_colour_ratio: float = 0.7  # ... else an occluder if this x nearer the colours seen in front of the model
     rigid_search_px: int = 48  # [px] a lost model is looked for by colour this far around (0: never)
     rigid_search_below: float = 0.8  # ... when ICP matches less than this x its running fraction
-    rigid_grow: bool = False  # above-support pixels around the rendered model start as probable foreground
-    rigid_refine: str = "checked"  # checked: GrabCut's mask unless it drops much of the model's; union: both
     rigid_keep_frac: float = 0.6  # GrabCut's mask is refused when it keeps less than this of the model's
-    rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (new faces, edges)
+    rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (edges, unseen faces)
 
 
 @dataclasses.dataclass
@@ -434,8 +443,9 @@ class ClassicalSegmenter:
             T, frac, rms = icp(model, T0, pm, exclude)
             if best is None or frac > best[1] + 0.02 or (abs(frac - best[1]) <= 0.02 and rms < best[2]):
                 best = (T, frac, rms, T0)
-        if c.rigid_search_px > 0 and (best[1] < c.rigid_search_below * model.frac_ref or not np.isfinite(best[2])):
-            T_s = search_shift(model, best[0], pm, rgb, c.rigid_search_px)  # lost: look around by colour
+        lost = best[1] < c.rigid_search_below * model.frac_ref or not np.isfinite(best[2])
+        if c.rigid_search_px > 0 and lost:
+            T_s = search_shift(model, best[0], pm, rgb, c.rigid_search_px)  # look around by colour
             if T_s is not None:
                 T, frac, rms = icp(model, T_s, pm, exclude)
                 if frac > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref):  # found again
@@ -445,7 +455,7 @@ class ClassicalSegmenter:
             model.frac_ref = frac if model.frac_ref >= 1.0 else 0.9 * model.frac_ref + 0.1 * frac
         if frac < c.rigid_min_inliers or not np.isfinite(rms):
             T = starts[-1]
-            msg = f"rigid model: ICP matched {frac:.0%} of the visible model (flow prior used)"
+            msg = f"rigid model: ICP matched {frac:.0%} of the visible model (its start pose kept)"
         model.T_prev, model.T, model.inlier_frac, model.rms = model.T, T, frac, rms
         box = model_box(model, K, (H, W))
         if box is None:
@@ -463,17 +473,15 @@ class ClassicalSegmenter:
         unlike = None
         if col is not None:  # something else in front, at the object's depth (a finger touching it)
             lab = to_lab(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
-            dcol = colour_distance(lab, col, foot, c.rigid_colour_win_px)
             front = occluded if ex is None else (occluded | ex)
             remember_occluder(model, lab[front])
-            unlike = vis & (dcol > c.rigid_colour_tol) if c.rigid_colour_tol > 0 else np.zeros_like(vis)
-            if model.occluder_lab is not None and len(model.occluder_lab) >= 30:
-                amb = vis & ~unlike & (dcol > c.rigid_colour_min)
+            unlike = np.zeros_like(vis)
+            if model.occluder_lab is not None and len(model.occluder_lab) >= 30 and vis.any():
+                dcol = colour_distance(lab, col, foot, vis, c.rigid_colour_win_px)
+                amb = vis & (dcol > c.rigid_colour_min)
                 if amb.any():  # looks more like what was in front than like the model there
                     docc = nearest_colour(lab[amb], model.occluder_lab)
-                    a = np.zeros_like(vis)
-                    a[amb] = docc < c.rigid_colour_ratio * dcol[amb]
-                    unlike |= a
+                    unlike[amb] = docc < c.rigid_colour_ratio * dcol[amb]
             if unlike.any():  # only what joins something seen in front: a finger, not a stripe of texture
                 seeds = cv2.dilate(front.astype(np.uint8), _disk(2)).astype(bool)
                 n, lab_cc = cv2.connectedComponents(unlike.astype(np.uint8), connectivity=8)
@@ -484,23 +492,27 @@ class ClassicalSegmenter:
             vis &= ~unlike
         if ex is not None:
             vis &= ~ex
+        cached = model.last_mask
+        unseen = np.count_nonzero(occluded) + (np.count_nonzero(unlike) if unlike is not None else 0)
+        if ex is not None:
+            unseen += np.count_nonzero(ex & foot)
+        if (cached is not None and unseen <= 0.01 * max(int(foot.sum()), 1)
+                and _same_pose(cached[0], T, model.X_mid)):
+            vis_full = np.zeros((H, W), bool)
+            vis_full[y0:y1, x0:x1] = vis
+            if np.count_nonzero(cached[1] ^ vis_full) <= 0.03 * max(int(vis.sum()), 1):
+                # a still object, in full view, seen as before: the mask it had (GrabCut is the costly part)
+                return (cached[2] if exclude is None else cached[2] & ~exclude), msg
         above, support = _above(pm.z, K, plane, roi, c) if plane is not None else (None, None)
         far = None
         if radius is not None:
             p_roi = prev[y0:y1, x0:x1] if vis.sum() < 20 else vis
             far = _outside_sphere(pm.z, K, roi, p_roi, c.radius_margin * radius + c.radius_pad_m)
-        self._debug = {"far": far if far is not None else np.zeros_like(vis), "z": z, "zm": zm, "valid": valid, "roi": roi, "foot": foot, "vis": vis.copy(), "occluded": occluded, "behind": behind,
-                       "unlike": unlike}
         m = vis.copy()
-        if c.rigid_grabcut:
+        if c.rigid_grabcut:  # edges, faces the model has not seen, and what colour says is not it
             labels = np.full(vis.shape, cv2.GC_BGD, np.uint8)
             band = cv2.dilate(foot.astype(np.uint8), _disk(c.band_px)).astype(bool)
             labels[band] = cv2.GC_PR_BGD
-            if above is not None and c.rigid_grow:
-                grow = band & above & ~foot
-                if far is not None:
-                    grow &= ~far
-                labels[grow] = cv2.GC_PR_FGD
             labels[vis] = cv2.GC_PR_FGD
             core = cv2.erode(vis.astype(np.uint8), _disk(c.erode_px)).astype(bool)
             labels[core] = cv2.GC_FGD
@@ -515,12 +527,8 @@ class ClassicalSegmenter:
                 labels[ex] = cv2.GC_BGD
             bgr = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
             g = _grabcut(bgr, labels, c.grabcut_iters_track)
-            if g is not None:
-                if c.rigid_refine == "union":
-                    m = g | cv2.erode(vis.astype(np.uint8), _disk(2)).astype(bool)
-                elif (g & vis).sum() >= c.rigid_keep_frac * vis.sum():
-                    m = g
-        self._debug["grabcut"] = m.copy()
+            if g is not None and (g & vis).sum() >= c.rigid_keep_frac * vis.sum():
+                m = g  # (GrabCut that drops much of what the model sees, where little is seen, is refused)
         if above is not None:
             m &= above | ~valid | vis
         m &= ~occluded
@@ -531,14 +539,25 @@ class ClassicalSegmenter:
         if vis.any():
             m = _keep_overlapping(m, vis)
         area = int(m.sum())
-        self._debug["final"] = m.copy()
         if area < c.min_area_px and vis.sum() >= c.min_area_px:
             m = vis
         elif area < c.min_area_px:
             return prev if exclude is None else prev & ~exclude, "rigid model: nothing visible, last mask kept"
         out = np.zeros((H, W), bool)
         out[y0:y1, x0:x1] = m
+        vis_full = np.zeros((H, W), bool)
+        vis_full[y0:y1, x0:x1] = vis
+        model.last_mask = (T.copy(), vis_full, out.copy())
         return out, msg
+
+
+def _same_pose(T_a: np.ndarray, T_b: np.ndarray, X: np.ndarray, trans_m: float = 0.002,
+               rot_rad: float = 0.01) -> bool:
+    """Do poses a and b put the model point X [m] within ``trans_m`` and turn it less than ``rot_rad``?"""
+    D = T_b @ np.linalg.inv(T_a)
+    Xa = T_a[:3, :3] @ X + T_a[:3, 3]
+    return (float(np.linalg.norm(D[:3, :3] @ Xa + D[:3, 3] - Xa)) < trans_m
+            and float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0))) < rot_rad)
 
 
 def _largest(mask: np.ndarray) -> np.ndarray:

@@ -39,13 +39,19 @@ class RigidModel:
     T_prev: np.ndarray | None = None  # the pose one frame before
     lab: np.ndarray | None = None  # (N, 3) float32 CIE Lab colour of each point where it was seen
     occluder_lab: np.ndarray | None = None  # (S, 3) Lab samples of what was seen in front of the model lately
+    last_mask: tuple | None = None  # (T, rendered visible mask, final mask) [full frame] of the last segmentation
     frac_ref: float = 1.0  # running mean of ICP's matched fraction (1 before the first)
     inlier_frac: float = 1.0  # of the last ICP: the visible model points with a correspondence
     rms: float = 0.0  # [m] of the last ICP's inliers
 
     @property
+    def X_mid(self) -> np.ndarray:
+        """The model's median point, in the model frame."""
+        return np.median(self.X, axis=0)
+
+    @property
     def centre(self) -> np.ndarray:
-        return self.T[:3, :3] @ np.median(self.X, axis=0) + self.T[:3, 3]
+        return self.T[:3, :3] @ self.X_mid + self.T[:3, 3]
 
 
 class PointMap:
@@ -121,7 +127,7 @@ def kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def flow_motion(flow_fwd: np.ndarray, prev_mask: np.ndarray, pm_prev: PointMap, pm: PointMap,
-                exclude: np.ndarray | None, max_pairs: int = 1000, iters: int = 64,
+                exclude: np.ndarray | None, max_pairs: int = 600, iters: int = 40,
                 inlier_m: float = 0.008, seed: int = 0) -> tuple[np.ndarray | None, int]:
     """Rigid motion (4x4, previous camera -> current camera coordinates of the object) from the
     forward ``flow_fwd`` (previous pixel + flow = current pixel) of the last mask's pixels, lifted
@@ -302,24 +308,26 @@ def model_box(model: RigidModel, K: np.ndarray, shape) -> tuple[float, float, fl
     return x0, y0, x1, y1
 
 
-def colour_distance(lab: np.ndarray, model_lab: np.ndarray, foot: np.ndarray, win: int = 2,
+def colour_distance(lab: np.ndarray, model_lab: np.ndarray, foot: np.ndarray, at: np.ndarray, win: int = 2,
                     w_L: float = 1.0 / 3.0) -> np.ndarray:
-    """Per pixel, the smallest Lab distance (lightness weighted ``w_L``: shading changes as the
-    object turns) between the observed colour and the rendered model colours within ``win`` px
-    (the pose is good to a pixel or two, the texture is not); inf outside the footprint."""
+    """At the pixels ``at`` (else inf), the smallest Lab distance (lightness weighted ``w_L``:
+    shading changes as the object turns) between the observed colour and the rendered model
+    colours (``model_lab`` where ``foot``) within ``win`` px: the pose is good to a pixel or
+    two, the texture is not."""
     h, w = foot.shape
-    best = np.full((h, w), np.inf, np.float32)
-    pad = ((win, win), (win, win))
-    fp = np.pad(foot, pad)
-    cp = np.pad(model_lab, pad + ((0, 0),))
+    ys, xs = np.nonzero(at)
     wv = np.array([w_L, 1.0, 1.0], np.float32)
+    obs = lab[ys, xs] * wv
+    best = np.full(len(ys), np.inf, np.float32)
     for dy in range(-win, win + 1):
+        yy = np.clip(ys + dy, 0, h - 1)
         for dx in range(-win, win + 1):
-            f = fp[win + dy:win + dy + h, win + dx:win + dx + w]
-            c = cp[win + dy:win + dy + h, win + dx:win + dx + w]
-            d = np.sqrt((((lab - c) * wv) ** 2).sum(axis=-1))
-            best = np.where(f, np.minimum(best, d), best)
-    return best
+            xx = np.clip(xs + dx, 0, w - 1)
+            d2 = ((obs - model_lab[yy, xx] * wv) ** 2).sum(axis=1)
+            best = np.where(foot[yy, xx], np.minimum(best, d2), best)
+    out = np.full((h, w), np.inf, np.float32)
+    out[ys, xs] = np.sqrt(best)
+    return out
 
 
 def nearest_colour(lab: np.ndarray, samples: np.ndarray, w_L: float = 1.0 / 3.0) -> np.ndarray:
