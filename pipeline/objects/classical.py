@@ -9,9 +9,21 @@ No learned model, CPU only (OpenCV):
    probable foreground (the largest connected blob of them, eroded, definite foreground),
    support pixels and everything outside the box background. Without depth, plain GrabCut
    from the box.
-3. **Tracking.** For each next frame the last mask is carried by dense optical flow (DIS,
-   backward flow, so the warp has no holes), then re-segmented by GrabCut seeded from it:
-   its eroded core definite foreground, the rest probable foreground, a band around it
+3. **Tracking with depth (default).** The first mask's depth points become a rigid 3D model
+   (:mod:`.rigid`). Each next frame its pose is found by point-to-plane ICP against the depth,
+   started from the last pose, a constant-velocity guess and the motion that the optical flow
+   of the last mask's pixels gives in 3D (the best match wins; a model ICP lost is looked for
+   by colour around its last place). The moved model is rendered: its pixels are the object
+   where the sensor sees the model's depth, an occluder where it sees something nearer (the
+   hand), or where a pixel joining such an occluder looks more like the colours seen in front
+   than like the model there (a finger touching the object). That prior does not erode under
+   the hand and is whole again when the hand leaves. GrabCut, seeded by it (the rendered
+   visible part probable foreground, its core definite, a band around the model probable
+   background; occluders, support, other objects and points far from the object background)
+   refines the edges. A still, unoccluded object seen as before keeps its last mask.
+4. **Tracking without depth** (or without a model). The last mask is carried by dense optical
+   flow (DIS, backward flow, so the warp has no holes), then re-segmented by GrabCut seeded
+   from it: its eroded core definite foreground, the rest probable foreground, a band around it
    probable background; support pixels, the given occluders (the hand's mask, from the hands
    stage) and the other objects' masks of that frame are background. The result keeps only
    above-support pixels (where depth is valid) and the blobs that overlap the carried mask.
@@ -30,6 +42,20 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .rigid import (
+    PointMap,
+    RigidModel,
+    build_model,
+    colour_distance,
+    flow_motion,
+    icp,
+    model_box,
+    nearest_colour,
+    remember_occluder,
+    render,
+    search_shift,
+    to_lab,
+)
 from .types import ObjectTrack, Prompt, mask_box
 
 log = logging.getLogger(__name__)
@@ -54,6 +80,16 @@ class ClassicalConfig:
     radius_margin: float = 1.2  # object pixels lie within this x the first mask's 3D radius of its centre
     radius_pad_m: float = 0.01  # [m] ... plus this
     geometric_union: bool = False  # add above-support pixels near the object that GrabCut dropped
+    rigid: bool = True  # track a rigid 3D model of the object (needs depth and K), see .rigid
+    rigid_depth_tol_m: float = 0.015  # [m] a model pixel is the object where the sensor sees its depth within this
+    rigid_min_inliers: float = 0.15  # an ICP that matches less of the visible model keeps its start pose
+    rigid_colour_min: float = 6.0  # a model pixel this close (CIE Lab, L / 3) to the model's colour is the object
+    rigid_colour_win_px: int = 2  # [px] ... to any model colour within this of the pixel
+    rigid_colour_ratio: float = 0.7  # ... else an occluder if this x nearer the colours seen in front of the model
+    rigid_search_px: int = 48  # [px] a lost model is looked for by colour this far around (0: never)
+    rigid_search_below: float = 0.8  # ... when ICP matches less than this x its running fraction
+    rigid_keep_frac: float = 0.6  # GrabCut's mask is refused when it keeps less than this of the model's
+    rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (edges, unseen faces)
 
 
 @dataclasses.dataclass
@@ -260,16 +296,21 @@ class ClassicalSegmenter:
         last: dict[str, np.ndarray | None] = {n: None for n in names}
         planes: dict[str, SupportPlane | None] = {}
         radius: dict[str, float | None] = {}
+        models: dict[str, RigidModel | None] = {n: None for n in names}
         prev_gray = None
+        pm_prev: PointMap | None = None
         for i, (rgb, depth_m) in enumerate(frames):
             H, W = rgb.shape[:2]
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            pm = PointMap(depth_m, K) if (c.rigid and depth_m is not None and K is not None) else None
             occ = occluders(i) if occluders is not None else None
             if occ is not None and c.occluder_dilate_px:
                 occ = cv2.dilate(occ.astype(np.uint8), _disk(c.occluder_dilate_px)).astype(bool)
-            flow = None
+            flow = flow_fwd = None
             if dis is not None and prev_gray is not None and any(m is not None for m in last.values()):
                 flow = dis.calc(gray, prev_gray, None)  # frame i -> i-1
+                if pm is not None and any(models.get(n) is not None for n in names):
+                    flow_fwd = dis.calc(prev_gray, gray, None)  # frame i-1 -> i, for the rigid models
             taken = np.zeros((H, W), bool)
             for name, prompt in prompts:
                 msg = ""
@@ -286,8 +327,13 @@ class ClassicalSegmenter:
                                 mask = None
                             else:
                                 radius[name] = _radius(mask, depth_m, K)
+                                models[name] = build_model(mask, pm, rgb) if pm is not None else None
                         else:
                             msg = "lost: no mask since an earlier frame"
+                    elif models[name] is not None and pm is not None:
+                        mask, msg = self._step_rigid(rgb, pm, pm_prev, K, last[name], flow_fwd, planes.get(name),
+                                                     taken if occ is None else taken | occ, radius.get(name),
+                                                     models[name])
                     else:
                         mask, msg = self._step(rgb, depth_m, K, last[name], flow, planes.get(name),
                                                taken if occ is None else taken | occ, radius.get(name))
@@ -301,6 +347,7 @@ class ClassicalSegmenter:
                 tracks[name].messages.append(msg)
                 scores[name].append(0.0 if mask is None else (0.5 if msg else 1.0))
             prev_gray = gray
+            pm_prev = pm
             if progress is not None:
                 progress(i)
         for n in names:
@@ -375,6 +422,142 @@ class ClassicalSegmenter:
         out = np.zeros((H, W), bool)
         out[y0:y1, x0:x1] = m
         return out, msg
+
+
+    def _step_rigid(self, rgb, pm: PointMap, pm_prev: PointMap | None, K, prev: np.ndarray, flow, plane,
+                    exclude, radius: float | None, model: RigidModel) -> tuple[np.ndarray, str]:
+        """One frame with the rigid model: flow prior -> ICP -> rendered prior -> GrabCut refinement."""
+        c = self.config
+        H, W = rgb.shape[:2]
+        msg = ""
+        # the object stayed, kept its velocity, or moved as the flow says: ICP from each, the best wins
+        starts = [model.T]
+        if model.T_prev is not None:
+            starts.append(model.T @ np.linalg.inv(model.T_prev) @ model.T)
+        if flow is not None and pm_prev is not None:
+            D, _ = flow_motion(flow, prev, pm_prev, pm, exclude)
+            if D is not None:
+                starts.append(D @ model.T)
+        best = None
+        for T0 in starts:
+            T, frac, rms = icp(model, T0, pm, exclude)
+            if best is None or frac > best[1] + 0.02 or (abs(frac - best[1]) <= 0.02 and rms < best[2]):
+                best = (T, frac, rms, T0)
+        lost = best[1] < c.rigid_search_below * model.frac_ref or not np.isfinite(best[2])
+        if c.rigid_search_px > 0 and lost:
+            T_s = search_shift(model, best[0], pm, rgb, c.rigid_search_px)  # look around by colour
+            if T_s is not None:
+                T, frac, rms = icp(model, T_s, pm, exclude)
+                if frac > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref):  # found again
+                    best = (T, frac, rms, T_s)
+        T, frac, rms, T0 = best
+        if np.isfinite(rms):
+            model.frac_ref = frac if model.frac_ref >= 1.0 else 0.9 * model.frac_ref + 0.1 * frac
+        if frac < c.rigid_min_inliers or not np.isfinite(rms):
+            T = starts[-1]
+            msg = f"rigid model: ICP matched {frac:.0%} of the visible model (its start pose kept)"
+        model.T_prev, model.T, model.inlier_frac, model.rms = model.T, T, frac, rms
+        box = model_box(model, K, (H, W))
+        if box is None:
+            return prev, "kept the last mask (the model is out of view)"
+        roi = _roi(box, (H, W), c.roi_margin_px)
+        x0, y0, x1, y1 = roi
+        zm, foot, col = render(model, K, roi, (H, W))
+        z = pm.z[y0:y1, x0:x1]
+        valid = pm.valid[y0:y1, x0:x1]
+        tol = c.rigid_depth_tol_m
+        occluded = foot & valid & (z < zm - tol)
+        behind = foot & valid & (z > zm + tol)
+        vis = foot & ~occluded & ~behind
+        ex = exclude[y0:y1, x0:x1] if exclude is not None else None
+        unlike = None
+        if col is not None:  # something else in front, at the object's depth (a finger touching it)
+            lab = to_lab(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
+            front = occluded if ex is None else (occluded | ex)
+            remember_occluder(model, lab[front])
+            unlike = np.zeros_like(vis)
+            if model.occluder_lab is not None and len(model.occluder_lab) >= 30 and vis.any():
+                dcol = colour_distance(lab, col, foot, vis, c.rigid_colour_win_px)
+                amb = vis & (dcol > c.rigid_colour_min)
+                if amb.any():  # looks more like what was in front than like the model there
+                    docc = nearest_colour(lab[amb], model.occluder_lab)
+                    unlike[amb] = docc < c.rigid_colour_ratio * dcol[amb]
+            if unlike.any():  # only what joins something seen in front: a finger, not a stripe of texture
+                seeds = cv2.dilate(front.astype(np.uint8), _disk(2)).astype(bool)
+                n, lab_cc = cv2.connectedComponents(unlike.astype(np.uint8), connectivity=8)
+                hit = np.zeros(n, bool)
+                hit[np.unique(lab_cc[seeds & unlike])] = True
+                hit[0] = False
+                unlike = hit[lab_cc]
+            vis &= ~unlike
+        if ex is not None:
+            vis &= ~ex
+        cached = model.last_mask
+        unseen = np.count_nonzero(occluded) + (np.count_nonzero(unlike) if unlike is not None else 0)
+        if ex is not None:
+            unseen += np.count_nonzero(ex & foot)
+        if (cached is not None and unseen <= 0.01 * max(int(foot.sum()), 1)
+                and _same_pose(cached[0], T, model.X_mid)):
+            vis_full = np.zeros((H, W), bool)
+            vis_full[y0:y1, x0:x1] = vis
+            if np.count_nonzero(cached[1] ^ vis_full) <= 0.03 * max(int(vis.sum()), 1):
+                # a still object, in full view, seen as before: the mask it had (GrabCut is the costly part)
+                return (cached[2] if exclude is None else cached[2] & ~exclude), msg
+        above, support = _above(pm.z, K, plane, roi, c) if plane is not None else (None, None)
+        far = None
+        if radius is not None:
+            p_roi = prev[y0:y1, x0:x1] if vis.sum() < 20 else vis
+            far = _outside_sphere(pm.z, K, roi, p_roi, c.radius_margin * radius + c.radius_pad_m)
+        m = vis.copy()
+        if c.rigid_grabcut:  # edges, faces the model has not seen, and what colour says is not it
+            labels = np.full(vis.shape, cv2.GC_BGD, np.uint8)
+            band = cv2.dilate(foot.astype(np.uint8), _disk(c.band_px)).astype(bool)
+            labels[band] = cv2.GC_PR_BGD
+            labels[vis] = cv2.GC_PR_FGD
+            core = cv2.erode(vis.astype(np.uint8), _disk(c.erode_px)).astype(bool)
+            labels[core] = cv2.GC_FGD
+            labels[occluded] = cv2.GC_BGD
+            if unlike is not None:
+                labels[unlike] = cv2.GC_PR_BGD
+            if support is not None:
+                labels[support & ~core] = cv2.GC_BGD
+            if far is not None:
+                labels[far] = cv2.GC_BGD
+            if ex is not None:
+                labels[ex] = cv2.GC_BGD
+            bgr = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2BGR)
+            g = _grabcut(bgr, labels, c.grabcut_iters_track)
+            if g is not None and (g & vis).sum() >= c.rigid_keep_frac * vis.sum():
+                m = g  # (GrabCut that drops much of what the model sees, where little is seen, is refused)
+        if above is not None:
+            m &= above | ~valid | vis
+        m &= ~occluded
+        if ex is not None:
+            m &= ~ex
+        if far is not None:
+            m &= ~far
+        if vis.any():
+            m = _keep_overlapping(m, vis)
+        area = int(m.sum())
+        if area < c.min_area_px and vis.sum() >= c.min_area_px:
+            m = vis
+        elif area < c.min_area_px:
+            return prev if exclude is None else prev & ~exclude, "rigid model: nothing visible, last mask kept"
+        out = np.zeros((H, W), bool)
+        out[y0:y1, x0:x1] = m
+        vis_full = np.zeros((H, W), bool)
+        vis_full[y0:y1, x0:x1] = vis
+        model.last_mask = (T.copy(), vis_full, out.copy())
+        return out, msg
+
+
+def _same_pose(T_a: np.ndarray, T_b: np.ndarray, X: np.ndarray, trans_m: float = 0.002,
+               rot_rad: float = 0.01) -> bool:
+    """Do poses a and b put the model point X [m] within ``trans_m`` and turn it less than ``rot_rad``?"""
+    D = T_b @ np.linalg.inv(T_a)
+    Xa = T_a[:3, :3] @ X + T_a[:3, 3]
+    return (float(np.linalg.norm(D[:3, :3] @ Xa + D[:3, 3] - Xa)) < trans_m
+            and float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0))) < rot_rad)
 
 
 def _largest(mask: np.ndarray) -> np.ndarray:
