@@ -412,7 +412,11 @@ def test_plan_base_falls_back_on_another_torso_height():
     assert ei.value.status == "unreachable"
     res = plan_base(req)
     assert res.torso_lift > 0.05 and res.stage2.status.value == "success"
-    assert res.metrics.frac_within >= 0.9
+    # the nearest height that plans without giving way (0.1 m since Stage II retries other IK
+    # branches: 3.8 mm / 0.08 rad; 0.2 m before, 2.6 mm / 0.05 rad)
+    from pipeline.planning.planner import gives_way
+
+    assert not gives_way(res) and res.metrics.max_trans < 0.005, res.metrics
 
 
 def test_plan_base_tries_other_torso_heights_when_the_plan_gives_way():
@@ -497,4 +501,17 @@ def test_a_fixed_base_plan_gets_stage1s_sample_configurations_too():
     req = PlanRequest.from_npz(Path(__file__).parent / "data" / "box_from_shelf_p102_fixed_base_ref.npz")
     p = plan(req, fixed_base=True)
     assert p.metrics.max_trans < 0.002 and p.metrics.frac_within == 1.0
+    assert p.stage2.min_clearance > 0.0
+
+
+def test_a_path_that_gives_way_is_solved_again_from_another_ik_branch():
+    """e2e ring_on_hook, placement 101, after its second base re-placement: the shoulder pan is at
+    1.56 of its 1.61 rad limit around the release and two IK branches alternate along the path. From
+    the chosen warm start Stage II gave way by 13 mm (the ring then missed the hook's centre by 2.4 cm);
+    a solution that gives way is now solved again from the other warm starts, and one tracks it."""
+    from pathlib import Path
+
+    req = PlanRequest.from_npz(Path(__file__).parent / "data" / "ring_on_hook_p101_fixed_base_ref.npz")
+    p = plan(req, fixed_base=True)
+    assert p.metrics.max_trans < 0.002 and p.metrics.max_rot < 0.05
     assert p.stage2.min_clearance > 0.0

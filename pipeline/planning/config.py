@@ -151,9 +151,13 @@ class Stage2Config:
     reach_tol_m: float = 0.05  # [m] a waypoint farther than this from its target is unreached
     reach_tol_rad: float = 0.30  # [rad] same for rotation (noise within it shows in the metrics)
     warm_stride: int = 8  # [poses] sequential-IK warm start on every k-th pose, interpolated
+    retry_deviation_m: float = 0.01  # [m] ours: a solution farther than this from a target (or ...
+    retry_deviation_rad: float = 0.1  # [rad] ... this) is solved again from the other warm starts
+    #                                   (stage2.warm_start's alternatives); = planner.GIVE_WAY_*
 
     def __post_init__(self):
-        for n in ("lambda_goal", "dt", "approach_dt", "reach_tol_m", "reach_tol_rad"):
+        for n in ("lambda_goal", "dt", "approach_dt", "reach_tol_m", "reach_tol_rad", "retry_deviation_m",
+                  "retry_deviation_rad"):
             _positive(f"Stage2Config.{n}", getattr(self, n))
         _positive("Stage2Config.abs_tol_m", self.abs_tol_m, allow_zero=True)
         for n in ("lambda_collision", "lambda_velocity", "standoff", "collision_margin",

@@ -377,7 +377,7 @@ _BRANCH_JUMP = 2.0
 
 
 def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
-               seeds: dict | None = None) -> np.ndarray:
+               seeds: dict | None = None, alternatives: bool = False):
     """Continuity-aware sequential IK on key nodes (every ``warm_stride``-th), interpolated in time.
 
     Each key is solved by a local IK from the previous key's answer, continuous joints
@@ -389,6 +389,10 @@ def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
     cannot be joined by the real motion: the jump needs more than the velocity limit over the
     segment's time, or the interpolation at the middle node misses its target by 5 cm / 0.5 rad
     more than the ends do (an IK that changed branch, e.g. a wrist flip, gives both).
+
+    ``alternatives``: return a list, the chosen warm start first, then the other chains (from
+    Stage I's branch, and from q_start without the seeds), for :func:`solve_stage2` to try where
+    the first one's solution gives way.
     """
     kin, goal, lo, hi = prob.kin, prob.goal, prob.lower, prob.upper
     stride, N = prob.cfg.warm_stride, prob.N
@@ -473,11 +477,19 @@ def warm_start(prob: TrajectoryProblem, q_start: np.ndarray, ik_fallback=None,
     # nearest node 1), which reaches every sample from one base, and the better one is kept
     # (found on e2e box_from_shelf: a wrist-flex limit hit 10 nodes in, 18x the velocity limit).
     Q, score = chain(np.asarray(q_start, dtype=np.float64))
-    if score[0] and seeds:
+    others = []
+    if seeds and (score[0] or alternatives):
         Q_s1, score_s1 = chain(seeds[min(seeds, key=lambda k: abs(k - 1))])
-        if score_s1 < score:
-            Q = Q_s1
-    return Q
+        if score[0] and score_s1 < score:
+            Q, Q_s1 = Q_s1, Q
+        others.append(Q_s1)
+    if not alternatives:
+        return Q
+    if seeds:  # and the chain that never falls back on the seeds (another branch at a joint limit)
+        kept, seeds = seeds, {}
+        others.append(chain(np.asarray(q_start, dtype=np.float64))[0])
+        seeds = kept
+    return [Q] + others
 
 
 # ---------------------------------------------------------------------- solver
@@ -572,29 +584,51 @@ def solve_stage2(kin: ArmKinematics, goal: GoalModel, T_target: np.ndarray, dt: 
     prob = TrajectoryProblem(kin=kin, goal=goal, T_target=T_target, dt=dt, lower=np.asarray(lower),
                              upper=np.asarray(upper), vlim=np.asarray(vlim), cfg=cfg,
                              spheres=spheres, field=field, field_gripper=field_gripper)
-    Q = (warm_start(prob, np.asarray(q_start, dtype=np.float64), ik_fallback, seeds) if Q_init is None
-         else np.asarray(Q_init))
+    starts = ([np.asarray(Q_init)] if Q_init is not None else
+              [warm_start(prob, np.asarray(q_start, dtype=np.float64), ik_fallback, seeds)])
     t_warm = time.perf_counter() - t0
-    Q, iters, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
-    # collision escalation: raise λ1 while the spheres penetrate the scene or the robot (the
-    # paper's λ1 only moves the arm within its self-motion: a 1 mm goal error costs more than a
-    # 3 cm deep contact), with the hinge margin narrowed so the path gives way no further than
-    # it must
-    scene, selfd = prob.clearances(Q)
-    for factor in cfg.collision_escalation:
-        if min(scene, selfd) >= 0.0:
-            break
-        prob.lambda_collision = cfg.lambda_collision * factor
-        prob.collision_margin = min(cfg.collision_margin, cfg.escalation_margin)
-        Q, it2, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
-        iters += it2
+
+    def run(Q0):
+        prob.lambda_collision, prob.collision_margin, prob.mu_v = cfg.lambda_collision, cfg.collision_margin, 1e3
+        Q, iters, converged, cost, terms = solve_lm(prob, Q0, cfg.max_iterations)
+        # collision escalation: raise λ1 while the spheres penetrate the scene or the robot (the
+        # paper's λ1 only moves the arm within its self-motion: a 1 mm goal error costs more than a
+        # 3 cm deep contact), with the hinge margin narrowed so the path gives way no further than
+        # it must
         scene, selfd = prob.clearances(Q)
-    Q_lim = rate_limit(Q, prob.lower, prob.upper, prob.cap)
-    if not np.array_equal(Q_lim, Q):  # the projection moved something: measure again
-        Q = Q_lim
-        scene, selfd = prob.clearances(Q)
-    T_fk = kin.fk(Q)
-    et, er = per_pose_errors(T_fk, T_target)
+        for factor in cfg.collision_escalation:
+            if min(scene, selfd) >= 0.0:
+                break
+            prob.lambda_collision = cfg.lambda_collision * factor
+            prob.collision_margin = min(cfg.collision_margin, cfg.escalation_margin)
+            Q, it2, converged, cost, terms = solve_lm(prob, Q, cfg.max_iterations)
+            iters += it2
+            scene, selfd = prob.clearances(Q)
+        Q_lim = rate_limit(Q, prob.lower, prob.upper, prob.cap)
+        if not np.array_equal(Q_lim, Q):  # the projection moved something: measure again
+            Q = Q_lim
+            scene, selfd = prob.clearances(Q)
+        et, er = per_pose_errors(kin.fk(Q), T_target)
+        return Q, iters, converged, cost, terms, scene, selfd, et, er
+
+    def deviation(r) -> float:  # the largest miss in units of the give-way thresholds
+        return float(max(np.max(r[7]) / cfg.retry_deviation_m, np.max(r[8]) / cfg.retry_deviation_rad))
+
+    best = run(starts[0])
+    if Q_init is None and deviation(best) > 1.0:
+        # the path gives way (or misses): near a joint limit another IK branch may follow it
+        # where this one cannot (ours; found on e2e ring_on_hook: the shoulder pan at 1.56 of
+        # 1.61 rad, two branches alternating, the chosen one 13 mm off, another 0.7 mm)
+        iters_all = best[1]
+        for Q0 in warm_start(prob, np.asarray(q_start, dtype=np.float64), ik_fallback, seeds, alternatives=True)[1:]:
+            r = run(Q0)
+            iters_all += r[1]
+            if deviation(r) < deviation(best) and min(r[5], r[6]) >= min(min(best[5], best[6]), 0.0):
+                best = r
+            if deviation(best) <= 1.0:
+                break
+        best = (best[0], iters_all) + best[2:]
+    Q, iters, converged, cost, terms, scene, selfd, et, er = best
     qd = np.diff(Q, axis=0) / dt[:, None]
     vel_ratio = float(np.max(np.abs(qd) / prob.vlim[None, :])) if len(qd) else 0.0
     seconds = time.perf_counter() - t0
