@@ -201,6 +201,16 @@ def _keep_overlapping(mask: np.ndarray, prior: np.ndarray, min_frac: float = 0.1
     return keep[lab]
 
 
+def _grabcut_labels(outline: np.ndarray, fg: np.ndarray, c) -> np.ndarray:
+    """GrabCut seeds: background, probably background within ``band_px`` of ``outline``,
+    probably foreground on ``fg``, foreground on ``fg`` eroded by ``erode_px``."""
+    labels = np.full(fg.shape, cv2.GC_BGD, np.uint8)
+    labels[cv2.dilate(outline.astype(np.uint8), _disk(c.band_px)).astype(bool)] = cv2.GC_PR_BGD
+    labels[fg] = cv2.GC_PR_FGD
+    labels[cv2.erode(fg.astype(np.uint8), _disk(c.erode_px)).astype(bool)] = cv2.GC_FGD
+    return labels
+
+
 def _disk(r: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
@@ -372,12 +382,7 @@ class ClassicalSegmenter:
         roi = _roi(box, (H, W), c.roi_margin_px)
         x0, y0, x1, y1 = roi
         p = prior[y0:y1, x0:x1]
-        labels = np.full(p.shape, cv2.GC_BGD, np.uint8)
-        band = cv2.dilate(p.astype(np.uint8), _disk(c.band_px)).astype(bool)
-        labels[band] = cv2.GC_PR_BGD
-        labels[p] = cv2.GC_PR_FGD
-        core = cv2.erode(p.astype(np.uint8), _disk(c.erode_px)).astype(bool)
-        labels[core] = cv2.GC_FGD
+        labels = _grabcut_labels(p, p, c)
         above, support = (_above(depth_m, K, plane, roi, c) if (plane is not None and depth_m is not None)
                           else (None, None))
         if support is not None:
@@ -510,12 +515,8 @@ class ClassicalSegmenter:
             far = _outside_sphere(pm.z, K, roi, p_roi, c.radius_margin * radius + c.radius_pad_m)
         m = vis.copy()
         if c.rigid_grabcut:  # edges, faces the model has not seen, and what colour says is not it
-            labels = np.full(vis.shape, cv2.GC_BGD, np.uint8)
-            band = cv2.dilate(foot.astype(np.uint8), _disk(c.band_px)).astype(bool)
-            labels[band] = cv2.GC_PR_BGD
-            labels[vis] = cv2.GC_PR_FGD
-            core = cv2.erode(vis.astype(np.uint8), _disk(c.erode_px)).astype(bool)
-            labels[core] = cv2.GC_FGD
+            labels = _grabcut_labels(foot, vis, c)
+            core = labels == cv2.GC_FGD
             labels[occluded] = cv2.GC_BGD
             if unlike is not None:
                 labels[unlike] = cv2.GC_PR_BGD
