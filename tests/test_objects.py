@@ -109,3 +109,45 @@ def test_bad_prompts_are_messages_not_crashes(move_box):
     assert "outside" in tracks[1].messages[0]
     with pytest.raises(InputError, match="text"):
         ClassicalSegmenter().detect(demo.rgb(0), Prompt(text="box"))
+
+
+def test_tracking_without_the_rigid_model_still_uses_depth(move_box):
+    """``rigid=False``: the carried mask, re-segmented with the support plane and the object's
+    sphere (the path taken when a model cannot be built)."""
+    from pipeline.demo_store import open_demo
+    from pipeline.objects.classical import ClassicalConfig
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(move_box), open_demo(move_box / "demo")
+    (name,) = truth.object_names
+    prompt = Prompt(box=mask_box(truth.mask("demo", 0, name)))
+    n = 15
+    (track,) = ClassicalSegmenter(ClassicalConfig(rigid=False)).track(
+        ((demo.rgb(i), demo.depth_m(i)) for i in range(n)), [(name, prompt)], demo.K)
+    ious = [iou(m, truth.mask("demo", i, name)) for i, m in enumerate(track.masks)]
+    assert np.mean(ious) >= 0.8, np.round(ious, 2)
+
+
+def test_pose_support_counts_what_the_camera_sees_through(move_box):
+    """The rigid model at its true pose is seen where it is; pulled towards the camera the
+    sensor sees through it (evidence against the pose); pushed away it hides behind the
+    surface the sensor sees (no evidence either way)."""
+    from pipeline.demo_store import open_demo
+    from pipeline.objects.rigid import PointMap, build_model, pose_support
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(move_box), open_demo(move_box / "demo")
+    (name,) = truth.object_names
+    pm = PointMap(demo.depth_m(0), demo.K)
+    model = build_model(truth.mask("demo", 0, name), pm, demo.rgb(0))
+    ray = model.centre / np.linalg.norm(model.centre)
+
+    def moved(d):
+        T = np.eye(4)
+        T[:3, 3] = d * ray
+        return pose_support(model, T, pm, None)
+
+    at, near, far = moved(0.0), moved(-0.03), moved(+0.03)
+    assert at.matched >= 0.9 * at.visible and at.through <= 0.01 * at.visible
+    assert near.through >= 0.8 * near.visible and near.score() < 0 < at.score()
+    assert far.through <= 0.05 * far.visible and far.occluded >= 0.8 * far.visible

@@ -12,8 +12,12 @@ No learned model, CPU only (OpenCV):
 3. **Tracking with depth (default).** The first mask's depth points become a rigid 3D model
    (:mod:`.rigid`). Each next frame its pose is found by point-to-plane ICP against the depth,
    started from the last pose, a constant-velocity guess and the motion that the optical flow
-   of the last mask's pixels gives in 3D (the best match wins; a model ICP lost is looked for
-   by colour around its last place). The moved model is rendered: its pixels are the object
+   of the last mask's pixels gives in 3D, and, when mostly hidden, the motion of what covers it
+   (a carried object moves with the hand). The pose the depth supports best wins: matched
+   model points minus 3x those the camera sees through (:class:`.rigid.PoseSupport`; points
+   hidden behind something nearer count for nothing). A model ICP lost is looked for by colour
+   around its last place, and over the whole image when the camera sees through a fifth of it.
+   The moved model is rendered: its pixels are the object
    where the sensor sees the model's depth, an occluder where it sees something nearer (the
    hand), or where a pixel joining such an occluder looks more like the colours seen in front
    than like the model there (a finger touching the object). That prior does not erode under
@@ -51,6 +55,7 @@ from .rigid import (
     icp,
     model_box,
     nearest_colour,
+    pose_support,
     remember_occluder,
     render,
     search_shift,
@@ -89,6 +94,9 @@ class ClassicalConfig:
     rigid_search_px: int = 48  # [px] a lost model is looked for by colour this far around (0: never)
     rigid_search_below: float = 0.8  # ... when ICP matches less than this x its running fraction
     rigid_keep_frac: float = 0.6  # GrabCut's mask is refused when it keeps less than this of the model's
+    rigid_through_weight: float = 3.0  # pose choice: matched - this x seen-through model points (rigid.PoseSupport)
+    rigid_relocate: bool = True  # a lost model (below) is looked for by colour over the whole image
+    rigid_lost_through: float = 0.2  # ... lost: the camera sees through more than this share of the visible model
     rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (edges, unseen faces)
 
 
@@ -383,6 +391,7 @@ class ClassicalSegmenter:
         x0, y0, x1, y1 = roi
         p = prior[y0:y1, x0:x1]
         labels = _grabcut_labels(p, p, c)
+        band = labels != cv2.GC_BGD  # within band_px of the carried mask
         above, support = (_above(depth_m, K, plane, roi, c) if (plane is not None and depth_m is not None)
                           else (None, None))
         if support is not None:
@@ -435,27 +444,48 @@ class ClassicalSegmenter:
         c = self.config
         H, W = rgb.shape[:2]
         msg = ""
+        ex_pose = exclude
         # the object stayed, kept its velocity, or moved as the flow says: ICP from each, the best wins
         starts = [model.T]
         if model.T_prev is not None:
             starts.append(model.T @ np.linalg.inv(model.T_prev) @ model.T)
         if flow is not None and pm_prev is not None:
-            D, _ = flow_motion(flow, prev, pm_prev, pm, exclude)
+            D, _ = flow_motion(flow, prev, pm_prev, pm, ex_pose)
             if D is not None:
                 starts.append(D @ model.T)
+            if model.front is not None and model.front.sum() >= 0.3 * max(int(prev.sum()), 1):
+                # mostly hidden: a carried object moves with what holds it (the hand in front of it)
+                D, _ = flow_motion(flow, model.front, pm_prev, pm, None)
+                if D is not None:
+                    starts.append(D @ model.T)
+        def judged(T, frac, rms, T0):
+            if not np.isfinite(rms):
+                return T, frac, rms, T0, -np.inf, 0, 0
+            sup = pose_support(model, T, pm, ex_pose)
+            return T, frac, rms, T0, sup.score(c.rigid_through_weight), sup.visible, sup.through
+
         best = None
         for T0 in starts:
-            T, frac, rms = icp(model, T0, pm, exclude)
-            if best is None or frac > best[1] + 0.02 or (abs(frac - best[1]) <= 0.02 and rms < best[2]):
-                best = (T, frac, rms, T0)
+            cand = judged(*icp(model, T0, pm, ex_pose), T0)
+            margin = 0.02 * max(cand[5], 1)  # of the visible model: within it, the smaller rms
+            if best is None or cand[4] > best[4] + margin or (cand[4] >= best[4] - margin and cand[2] < best[2]):
+                best = cand
         lost = best[1] < c.rigid_search_below * model.frac_ref or not np.isfinite(best[2])
         if c.rigid_search_px > 0 and lost:
             T_s = search_shift(model, best[0], pm, rgb, c.rigid_search_px)  # look around by colour
             if T_s is not None:
-                T, frac, rms = icp(model, T_s, pm, exclude)
-                if frac > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref):  # found again
-                    best = (T, frac, rms, T_s)
-        T, frac, rms, T0 = best
+                cand = judged(*icp(model, T_s, pm, ex_pose), T_s)
+                if cand[1] > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref) and cand[4] > best[4]:
+                    best = cand  # found again
+        if c.rigid_relocate and best[5] > 0 and best[6] > c.rigid_lost_through * best[5]:
+            # the camera sees through much of the model: lost (it was carried off under a hand);
+            # looked for by colour over the whole image, kept where the depth agrees better
+            T_s = search_shift(model, best[0], pm, rgb, max(H, W))
+            if T_s is not None:
+                cand = judged(*icp(model, T_s, pm, ex_pose), T_s)
+                if cand[4] > best[4] + 0.05 * max(cand[5], 1) and cand[6] <= c.rigid_lost_through * cand[5]:
+                    best = cand
+        T, frac, rms, T0 = best[:4]
         if np.isfinite(rms):
             model.frac_ref = frac if model.frac_ref >= 1.0 else 0.9 * model.frac_ref + 0.1 * frac
         if frac < c.rigid_min_inliers or not np.isfinite(rms):
@@ -472,6 +502,8 @@ class ClassicalSegmenter:
         valid = pm.valid[y0:y1, x0:x1]
         tol = c.rigid_depth_tol_m
         occluded = foot & valid & (z < zm - tol)
+        model.front = np.zeros((H, W), bool)
+        model.front[y0:y1, x0:x1] = occluded
         behind = foot & valid & (z > zm + tol)
         vis = foot & ~occluded & ~behind
         ex = exclude[y0:y1, x0:x1] if exclude is not None else None

@@ -40,6 +40,7 @@ class RigidModel:
     lab: np.ndarray | None = None  # (N, 3) float32 CIE Lab colour of each point where it was seen
     occluder_lab: np.ndarray | None = None  # (S, 3) Lab samples of what was seen in front of the model lately
     last_mask: tuple | None = None  # (T, rendered visible mask, final mask) [full frame] of the last segmentation
+    front: np.ndarray | None = None  # (H, W) bool: the pixels seen in front of the model in the last frame
     frac_ref: float = 1.0  # running mean of ICP's matched fraction (1 before the first)
     inlier_frac: float = 1.0  # of the last ICP: the visible model points with a correspondence
     rms: float = 0.0  # [m] of the last ICP's inliers
@@ -247,6 +248,45 @@ def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | N
     return T, frac, rms
 
 
+@dataclasses.dataclass(frozen=True)
+class PoseSupport:
+    """How the sensor's depth agrees with the model at a pose, over the model points that face
+    the camera inside the image: ``matched`` seen at the model's depth (within ``tol``),
+    ``occluded`` behind something nearer (a hand in front: consistent with the pose, no evidence
+    for it), ``through`` in front of what the sensor sees (the camera sees through the model
+    there: evidence against the pose); pixels without depth or excluded count for nothing."""
+
+    visible: int
+    matched: int
+    occluded: int
+    through: int
+
+    def score(self, through_weight: float = 3.0) -> float:
+        """matched - w·through: a pose sunk into a surface, or slid off the object, sees through
+        much of the model; a mostly hidden pose is not penalised for what the occluder hides."""
+        return self.matched - through_weight * self.through
+
+
+def pose_support(model: RigidModel, T: np.ndarray, pm: PointMap, exclude: np.ndarray | None,
+                 tol_m: float = 0.015, max_points: int = 1500, seed: int = 0) -> PoseSupport:
+    """:class:`PoseSupport` of pose ``T`` (the same point sample as :func:`icp`'s)."""
+    H, W = pm.shape
+    N = len(model.X)
+    sel = np.random.default_rng(seed).choice(N, max_points, replace=False) if N > max_points else np.arange(N)
+    P = model.X[sel] @ T[:3, :3].T + T[:3, 3]
+    nP = model.n[sel] @ T[:3, :3].T
+    u, v = _project(P, pm.K)
+    ui, vi = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    vis = (np.einsum("ij,ij->i", nP, P) < 0) & (P[:, 2] > 0.05) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    ui, vi, z = ui[vis], vi[vis], P[vis, 2]
+    ok = pm.valid[vi, ui]
+    if exclude is not None:
+        ok &= ~exclude[vi, ui]
+    zs = pm.z[vi, ui]
+    return PoseSupport(int(vis.sum()), int((ok & (np.abs(zs - z) <= tol_m)).sum()),
+                       int((ok & (zs < z - tol_m)).sum()), int((ok & (zs > z + tol_m)).sum()))
+
+
 def render(model: RigidModel, K: np.ndarray, roi, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """The moved model's depth (ROI-sized, 0 where no model), footprint and Lab colour (None
     without colours), from its points splatted in a z-buffer, closed by the point spacing at the
@@ -373,11 +413,17 @@ def search_shift(model: RigidModel, T: np.ndarray, pm: PointMap, rgb: np.ndarray
         return None
     wv = np.array([w_L, 1.0, 1.0], np.float32)
     img = to_lab(np.ascontiguousarray(rgb[sy0:sy1, sx0:sx1])) * wv
+    tpl = np.ascontiguousarray(col * wv)
     m3 = np.repeat(foot[..., None], 3, axis=2).astype(np.float32)
-    res = cv2.matchTemplate(img, np.ascontiguousarray(col * wv), cv2.TM_SQDIFF, mask=m3)
+    s = 2 if min(sx1 - sx0, sy1 - sy0) > 200 and min(foot.shape) >= 16 else 1  # a wide search at half size
+    if s > 1:
+        img = cv2.resize(img, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        tpl = cv2.resize(tpl, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        m3 = (cv2.resize(m3, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) > 0.99).astype(np.float32)
+    res = cv2.matchTemplate(img, tpl, cv2.TM_SQDIFF, mask=m3)
     res = np.where(np.isfinite(res), res, np.inf)
     dy, dx = np.unravel_index(int(np.argmin(res)), res.shape)
-    du, dv = sx0 + dx - tx0, sy0 + dy - ty0
+    du, dv = sx0 + s * dx - tx0, sy0 + s * dy - ty0
     if du == 0 and dv == 0:
         return None
     fy, fx = np.nonzero(foot)
