@@ -23,6 +23,16 @@ consistent set and nothing is lost.
 Bad input never loses the other frames: a frame without a hand, without depth, an object not
 found at its prompt, a prompt outside the image, an unreadable frame: each is a message of that
 frame in the result (``messages``), and the run goes on.
+
+``hands="remote"``: a :class:`~pipeline.hands.remote.HandsWorker` on another machine estimates
+the hands (``hands_connect`` endpoints, ``hands_prefix``, ``hands_timeout_s`` per frame); depth
+alignment and temporal handling stay here. A frame the worker does not answer, or answers with
+an error, is that frame's message. When no worker is reachable for the first frame's whole
+timeout, or ``hands_max_misses`` frames in a row go unanswered, the hand stage stops asking
+(the remaining frames would each cost a timeout): the objects still run and are written, and
+``errors["hands"]`` (in the result, its summary and understand.json) names the key and the
+endpoint; the CLI then exits 1 and a console job fails with it. Hands the worker did answer
+before it was lost are kept and written.
 """
 from __future__ import annotations
 
@@ -39,6 +49,7 @@ import numpy as np
 from .demo_store import Demo, encode_png, write_bytes_atomic, write_json_atomic, write_npz_atomic
 from .errors import HRT1Error, InputError
 from .hands.align import AlignConfig, align_hand, occluder_mask
+from .hands.remote import DEFAULT_MAX_MISSES, DEFAULT_PREFIX, DEFAULT_TIMEOUT_S, HandsWorkerGone
 from .hands.temporal import HandTrackResult, TemporalConfig, build_track
 from .hands.types import HandObservation
 from .objects.types import ObjectTrack, Prompt
@@ -48,13 +59,13 @@ log = logging.getLogger(__name__)
 HANDS_FILE = "hands.npz"
 SUMMARY_FILE = "understand.json"
 PREV_MASKS_DIR = "masks.prev"  # under out/: masks replaced by --resegment, <object>/<timestamp>/
-HAND_BACKENDS = ("mediapipe", "hamer", "oracle")
+HAND_BACKENDS = ("mediapipe", "hamer", "oracle", "remote")
 OBJECT_BACKENDS = ("classical", "hf", "oracle", "none")
 
 
 @dataclasses.dataclass(frozen=True)
 class UnderstandConfig:
-    hands: str = "mediapipe"  # mediapipe | hamer | oracle | none
+    hands: str = "mediapipe"  # mediapipe | hamer | oracle | remote | none
     objects: str = "classical"  # classical | hf | oracle | none
     search_every: int = 4  # MediaPipe: while no hand is followed, the full tiled search every N frames
     hamer_dir: str | None = None  # HaMeR results folder (default: found in the demo)
@@ -62,6 +73,13 @@ class UnderstandConfig:
     hf_dino: str | None = None  # objects=hf: GroundingDINO folder / cached id (default grounding-dino-tiny)
     hf_sam2: str | None = None  # objects=hf: SAM2 folder / cached id (default sam2.1-hiera-tiny)
     resegment: bool = False  # segment objects that already have masks (the old ones are moved aside)
+    # hands=remote: the worker's zenoh endpoints (default $HRT1_ZENOH_CONNECT, else
+    # hands.remote.DEFAULT_ENDPOINT), its key prefix, the seconds one frame may take, and how many
+    # frames in a row may go unanswered before the worker counts as lost
+    hands_connect: tuple[str, ...] = ()
+    hands_prefix: str = DEFAULT_PREFIX
+    hands_timeout_s: float = DEFAULT_TIMEOUT_S
+    hands_max_misses: int = DEFAULT_MAX_MISSES
     oracle_noise_px: float = 3.0
     oracle_depth_bias: tuple[float, float] = (0.10, 0.25)
     oracle_min_visible: int = 6  # oracle: a hand is reported when at least this many keypoints are visible
@@ -75,6 +93,13 @@ class UnderstandConfig:
             raise InputError(f"objects backend must be one of {', '.join(OBJECT_BACKENDS)}, got {self.objects!r}")
         if self.search_every < 1:
             raise InputError(f"search_every must be >= 1, got {self.search_every}")
+        if isinstance(self.hands_connect, str):  # "tcp/a:1,tcp/b:2" from a job's parameters
+            object.__setattr__(self, "hands_connect", tuple(e.strip() for e in self.hands_connect.split(",") if e.strip()))
+        object.__setattr__(self, "hands_connect", tuple(self.hands_connect))
+        if not self.hands_timeout_s > 0:
+            raise InputError(f"hands_timeout_s must be > 0, got {self.hands_timeout_s}")
+        if self.hands_max_misses < 1:
+            raise InputError(f"hands_max_misses must be >= 1, got {self.hands_max_misses}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -89,6 +114,7 @@ class UnderstandResult:
     messages: list[dict]  # {"frame": i, "frame_id", "stage": "hands"|"objects:<name>"|"frame", "message"}
     seconds: dict[str, float]
     written: dict[str, str] = dataclasses.field(default_factory=dict)
+    errors: dict[str, str] = dataclasses.field(default_factory=dict)  # stage -> why it stopped (module docstring)
 
     def summary(self) -> dict:
         hands = None
@@ -100,7 +126,7 @@ class UnderstandResult:
                 "objects": {t.name: {"frames_with_mask": int(sum(m is not None for m in t.masks)),
                                      "box": None if t.box is None else [round(float(b), 1) for b in t.box],
                                      "backend": t.backend} for t in self.objects},
-                "messages": self.messages, "written": self.written}
+                "messages": self.messages, "written": self.written, "errors": self.errors}
 
 
 def prompts_from_meta(demo: Demo) -> dict[str, Prompt]:
@@ -141,13 +167,19 @@ def _read_frame(demo: Demo, i: int, messages: list[dict], need_depth: bool = Tru
 
 
 def make_hand_source(demo: Demo, config: UnderstandConfig, truth=None):
-    """A callable (i, rgb, K) -> [HandObservation] for the configured backend."""
+    """A callable (i, rgb, K, depth) -> [HandObservation] for the configured backend; one with a
+    ``close()`` (remote: its zenoh session) is closed by :func:`understand`."""
+    if config.hands == "remote":
+        from .hands.remote import RemoteHandSource, client_zenoh_config
+
+        return RemoteHandSource(client_zenoh_config(config.hands_connect), config.hands_prefix,
+                                config.hands_timeout_s, config.hands_max_misses)
     if config.hands == "mediapipe":
         from .hands.mediapipe_backend import MediaPipeHands
 
         est = MediaPipeHands()
 
-        def mp_source(i, rgb, K):
+        def mp_source(i, rgb, K, depth=None):
             search = not est._last and (i % config.search_every == 0)
             return est.estimate(rgb, K, search=search or bool(est._last))
 
@@ -160,7 +192,7 @@ def make_hand_source(demo: Demo, config: UnderstandConfig, truth=None):
             raise InputError(f"{demo.root}: no HaMeR results (out/hamer/model/NNNNNN.npz or hamer_out/); "
                              "give the folder with --hamer-dir")
         src = HamerResults(folder)
-        return lambda i, rgb, K: src.estimate_frame(demo.frame_ids[i], K)
+        return lambda i, rgb, K, depth=None: src.estimate_frame(demo.frame_ids[i], K)
     if config.hands == "oracle":
         from .hands.oracle import OracleConfig, OracleHands
 
@@ -170,7 +202,7 @@ def make_hand_source(demo: Demo, config: UnderstandConfig, truth=None):
         orc = OracleHands(truth, OracleConfig(noise_px=config.oracle_noise_px,
                                               depth_bias=tuple(config.oracle_depth_bias),
                                               min_visible=config.oracle_min_visible))
-        return lambda i, rgb, K: orc.estimate_frame(i, K)
+        return lambda i, rgb, K, depth=None: orc.estimate_frame(i, K)
     raise InputError(f"unknown hands backend {config.hands!r}")
 
 
@@ -190,7 +222,6 @@ def understand(demo: Demo, config: UnderstandConfig | None = None, prompts: Mapp
     first); default from meta.json. ``progress(stage, i, n)`` is called after each frame.
     """
     config = config or UnderstandConfig()
-    K = demo.K
     idx = list(frames if frames is not None else range(demo.num_frames))
     F = len(idx)
     messages: list[dict] = []
@@ -199,46 +230,9 @@ def understand(demo: Demo, config: UnderstandConfig | None = None, prompts: Mapp
 
     # ---- hands
     hand_track = None
-    per_frame: list[list[HandObservation]] = [[] for _ in range(F)]
+    errors: dict[str, str] = {}
     if config.hands != "none":
-        t0 = time.perf_counter()
-        source = make_hand_source(demo, config, truth)
-        t_det = t_align = 0.0
-        for k, i in enumerate(idx):
-            rgb, depth = _read_frame(demo, i, messages)
-            if rgb is not None:
-                ta = time.perf_counter()
-                try:
-                    obs = source(i, rgb, K)
-                except HRT1Error as exc:
-                    messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands", "message": str(exc)})
-                    obs = []
-                tb = time.perf_counter()
-                t_det += tb - ta
-                aligned = []
-                for o in obs:
-                    a = align_hand(o, depth, K, config.align)
-                    aligned.append(a)
-                    for note in a.notes:
-                        if not note.startswith("oracle"):
-                            messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands",
-                                             "message": note})
-                t_align += time.perf_counter() - tb
-                per_frame[k] = aligned
-                if not obs:
-                    messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands",
-                                     "message": "no hand found"})
-            if progress:
-                progress("hands", k, F)
-        hand_track = build_track(per_frame, demo.meta.hand_side if demo.has_meta else "", config.temporal)
-        for k, f in enumerate(hand_track.flags):
-            for flag in f:
-                if flag != "not_depth_aligned":
-                    messages.append({"frame": idx[k], "frame_id": demo.frame_ids[idx[k]], "stage": "hands",
-                                     "message": flag})
-        seconds["hands_detect"] = t_det
-        seconds["hands_align"] = t_align
-        seconds["hands"] = time.perf_counter() - t0
+        hand_track = _hand_stage(demo, config, truth, idx, messages, seconds, errors, progress)
 
     # ---- objects
     tracks: list[ObjectTrack] = []
@@ -286,13 +280,77 @@ def understand(demo: Demo, config: UnderstandConfig | None = None, prompts: Mapp
                                      "message": m})
         seconds["objects"] = time.perf_counter() - t0
 
-    result = UnderstandResult(F, [demo.frame_ids[i] for i in idx], hand_track, tracks, messages, seconds)
+    result = UnderstandResult(F, [demo.frame_ids[i] for i in idx], hand_track, tracks, messages, seconds,
+                              errors=errors)
     if write:
         t0 = time.perf_counter()
         write_results(demo, result, config)
         seconds["write"] = time.perf_counter() - t0
         write_json_atomic(demo.out_dir / SUMMARY_FILE, {"params": config.to_dict(), **result.summary()})
     return result
+
+
+def _hand_stage(demo, config, truth, idx, messages, seconds, errors, progress) -> HandTrackResult | None:
+    """Hands on every frame of ``idx``, depth-aligned, then the temporal track; None when the
+    backend gave up before any frame (``errors["hands"]`` says why)."""
+    K, F = demo.K, len(idx)
+    t0 = time.perf_counter()
+    per_frame: list[list[HandObservation]] = [[] for _ in range(F)]
+    source = make_hand_source(demo, config, truth)
+    t_det = t_align = 0.0
+    try:
+        for k, i in enumerate(idx):
+            rgb, depth = _read_frame(demo, i, messages)
+            if rgb is not None:
+                ta = time.perf_counter()
+                failed = False
+                try:
+                    obs = source(i, rgb, K, depth)
+                except HandsWorkerGone as exc:  # asking on would cost a timeout per frame
+                    errors["hands"] = str(exc)
+                    messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands", "message": str(exc)})
+                    messages.append({"frame": None, "frame_id": None, "stage": "hands",
+                                     "message": f"hands stopped at frame {demo.frame_ids[i]}: it and the "
+                                                f"{F - k - 1} frames after it not estimated"})
+                    break
+                except HRT1Error as exc:
+                    messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands", "message": str(exc)})
+                    obs, failed = [], True
+                tb = time.perf_counter()
+                t_det += tb - ta
+                per_frame[k] = _align_frame(obs, depth, K, config, demo.frame_ids[i], i, messages)
+                t_align += time.perf_counter() - tb
+                if not obs and not failed:
+                    messages.append({"frame": i, "frame_id": demo.frame_ids[i], "stage": "hands",
+                                     "message": "no hand found"})
+            if progress:
+                progress("hands", k, F)
+    finally:
+        if hasattr(source, "close"):
+            source.close()
+    seconds["hands_detect"] = t_det
+    seconds["hands_align"] = t_align
+    seconds["hands"] = time.perf_counter() - t0
+    if "hands" in errors and not getattr(source, "answered", 0):
+        return None  # nothing estimated: no hands.npz rather than one that says "no hand anywhere"
+    track = build_track(per_frame, demo.meta.hand_side if demo.has_meta else "", config.temporal)
+    for k, f in enumerate(track.flags):
+        for flag in f:
+            if flag != "not_depth_aligned":
+                messages.append({"frame": idx[k], "frame_id": demo.frame_ids[idx[k]], "stage": "hands",
+                                 "message": flag})
+    return track
+
+
+def _align_frame(obs, depth, K, config, frame_id, i, messages) -> list[HandObservation]:
+    aligned = []
+    for o in obs:
+        a = align_hand(o, depth, K, config.align)
+        aligned.append(a)
+        for note in a.notes:
+            if not note.startswith("oracle"):
+                messages.append({"frame": i, "frame_id": frame_id, "stage": "hands", "message": note})
+    return aligned
 
 
 def has_given_masks(demo: Demo, name: str) -> bool:

@@ -104,6 +104,10 @@ def _last_json(text: str) -> dict:
 
 # ----------------------------------------------------------------------------- understand
 
+REMOTE_HAND_PARAMS = {"hands_connect": lambda v: v if isinstance(v, str) else tuple(str(e) for e in v),
+                      "hands_prefix": str, "hands_timeout_s": float, "hands_max_misses": int}
+
+
 def run_understand(ctx: JobContext) -> dict:
     from pipeline.demo_store import open_demo
     from pipeline.objects.types import Prompt
@@ -112,9 +116,12 @@ def run_understand(ctx: JobContext) -> dict:
     demo = open_demo(ctx.demo_path().resolve(), check="structure")
     p = ctx.params
     synthetic = truth_dir_for(ctx.data, ctx.inputs["demo"]) is not None
+    # hands "remote": a hands worker elsewhere; hands_connect (endpoint or list, default
+    # $HRT1_ZENOH_CONNECT of the job process), hands_prefix, hands_timeout_s as UnderstandConfig's
+    remote = {k: cast(p[k]) for k, cast in REMOTE_HAND_PARAMS.items() if p.get(k) is not None}
     # a synthetic hand is no MediaPipe hand: the oracle backend (truth + HaMeR-like errors) stands in
     config = UnderstandConfig(hands=p.get("hands", "oracle" if synthetic else "mediapipe"), objects=p.get("objects", "classical"),
-                              search_every=int(p.get("search_every", 4)))
+                              search_every=int(p.get("search_every", 4)), **remote)
     prompts = None
     if p.get("prompts"):
         prompts = {str(k): Prompt.parse(",".join(str(x) for x in v) if isinstance(v, (list, tuple)) else str(v))
@@ -130,6 +137,8 @@ def run_understand(ctx: JobContext) -> dict:
     summary = result.summary()
     for m in result.messages[:20]:
         ctx.log(f"frame {m.get('frame_id')}: {m.get('stage')}: {m.get('message')}")
+    if result.errors:  # the other stages' results are written; the job still fails with the reason
+        raise HRT1Error("; ".join(f"{stage}: {why}" for stage, why in result.errors.items()))
     return {"summary": summary, "hands": (demo.out_dir / "hands.npz").is_file(), "masks": demo.mask_objects()}
 
 

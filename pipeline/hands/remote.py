@@ -2,10 +2,10 @@
 
 So a GPU machine can run HaMeR (or MediaPipe, or the oracle) for the console::
 
-    # on the GPU machine
-    worker = HandsWorker(estimator, open_session(ZenohConfig(listen=("tcp/0.0.0.0:7460",))))
-    # on the console
-    hands = RemoteHands(ZenohConfig(connect=("tcp/gpu-box:7460",)), timeout_s=10)
+    # on the GPU machine (or: hrt1 hands --serve --listen tcp/0.0.0.0:7461)
+    worker = HandsWorker(estimator, open_session(ZenohConfig(listen=("tcp/0.0.0.0:7461",))))
+    # on the console (or: hrt1 understand DEMO --hands remote --connect tcp/gpu-box:7461)
+    hands = RemoteHands(ZenohConfig(connect=("tcp/gpu-box:7461",)), timeout_s=10)
     hands.estimate(rgb, K)  # -> [HandObservation], the same protocol as every backend
 
 Wire format (both ways an ``.npz`` archive, ``allow_pickle=False``):
@@ -19,8 +19,16 @@ Wire format (both ways an ``.npz`` archive, ``allow_pickle=False``):
   ``h<k>_faces`` (T, 3), ``h<k>_translation_before`` / ``h<k>_translation_after`` (3,);
 - an error is a zenoh error reply whose payload is the message (UTF-8).
 
-The client raises :class:`RemoteHandsError` with the key and endpoints when no worker answers
-within ``timeout_s``, when the worker reports an error, or when the reply is malformed.
+The client raises :class:`RemoteHandsError` with the key and endpoints when the worker reports
+an error or the reply is malformed, and :class:`HandsWorkerTimeout` when no answer came within
+``timeout_s``: either no worker was reachable for that whole time (zenoh answers a query that
+no queryable matches at once, so the client asks again until the deadline: that also covers a
+link still coming up), or a worker took the query but was too slow.
+
+:class:`RemoteHandSource` is the per-video use (``understand --hands remote``): it sends the
+frame index and depth with each frame, and gives up on the worker (:class:`HandsWorkerGone`)
+when none was reachable for the first frame's whole timeout, or when ``max_misses``
+consecutive frames went unanswered, so an absent worker costs one timeout, not one per frame.
 """
 from __future__ import annotations
 
@@ -40,10 +48,25 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PREFIX = "hrt1/hands"
 DEFAULT_TIMEOUT_S = 10.0
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7461"  # beside the align worker's 7460
+DEFAULT_MAX_MISSES = 3
+_RETRY_S = 0.05  # between queries that no queryable matched
 
 
 class RemoteHandsError(HRT1Error):
     """No hands worker answered, or it answered with an error."""
+
+
+class HandsWorkerTimeout(RemoteHandsError):
+    """No answer within the timeout; ``worker_seen``: a worker took the query (slow, not absent)."""
+
+    def __init__(self, message: str, worker_seen: bool):
+        super().__init__(message)
+        self.worker_seen = worker_seen
+
+
+class HandsWorkerGone(RemoteHandsError):
+    """The worker is absent or lost for good: stop asking it for the rest of the video."""
 
 
 # ----------------------------------------------------------------------------- codec
@@ -197,6 +220,11 @@ class HandsWorker:
 
 # ----------------------------------------------------------------------------- client
 
+def _endpoints(cfg) -> str:
+    """'connect tcp/a:1, listen tcp/b:2' of a ZenohConfig, for the messages."""
+    return "; ".join(f"{k} {', '.join(v)}" for k, v in (("connect", cfg.connect), ("listen", cfg.listen)) if v)
+
+
 class RemoteHands:
     """A hand backend (``estimate(rgb, K)``) that asks a :class:`HandsWorker` over zenoh.
 
@@ -212,7 +240,7 @@ class RemoteHands:
         if timeout_s <= 0:
             raise InputError(f"timeout_s must be > 0, got {timeout_s}")
         self._own = isinstance(session, ZenohConfig)
-        self._where = (f"listen {list(session.listen)}, connect {list(session.connect)}" if self._own else "")
+        self._where = _endpoints(session) if self._own else ""
         self.session = open_session(session) if self._own else session
         self.key = f"{prefix.rstrip('/')}/estimate"
         self.timeout_s = float(timeout_s)
@@ -225,18 +253,28 @@ class RemoteHands:
                  frame: int | None = None) -> list[HandObservation]:
         payload = encode_request(rgb, K, depth_m, frame, self._reset)
         t0 = time.monotonic()
-        errors = []
-        for reply in self.session.get(self.key, payload=payload, timeout=self.timeout_s):
-            if reply.ok is not None:
-                self._reset = False
-                return decode_hands(reply.ok.payload.to_bytes())
-            errors.append(reply.err.payload.to_bytes().decode("utf-8", "replace"))
-        if errors:
-            raise RemoteHandsError(f"hands worker on {self.key}: {errors[0]}")
-        where = f" ({self._where})" if self._where else ""
-        raise RemoteHandsError(f"no hands worker answered on {self.key} within {self.timeout_s:g} s"
-                               f"{where} (waited {time.monotonic() - t0:.1f} s): start one with "
-                               "HandsWorker on the GPU machine, and check the endpoints")
+        deadline = t0 + self.timeout_s
+        while True:
+            replies = list(self.session.get(self.key, payload=payload, timeout=max(deadline - time.monotonic(), 0.01)))
+            for reply in replies:
+                if reply.ok is not None:
+                    self._reset = False
+                    return decode_hands(reply.ok.payload.to_bytes())
+            if replies:  # error replies only
+                msg = replies[0].err.payload.to_bytes().decode("utf-8", "replace")
+                if msg == "Timeout":  # zenoh's own: a worker has the query but did not answer in time
+                    raise HandsWorkerTimeout(f"the hands worker on {self.key}{self._at()} did not answer within "
+                                             f"{self.timeout_s:g} s (busy or slow: raise the timeout)", True)
+                raise RemoteHandsError(f"hands worker on {self.key}: {msg}")
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(_RETRY_S)  # no queryable matched (yet): the worker or the link may still come up
+        raise HandsWorkerTimeout(f"no hands worker answered on {self.key} within {self.timeout_s:g} s{self._at()} "
+                                 f"(waited {time.monotonic() - t0:.1f} s): start one on the GPU machine "
+                                 "(hrt1 hands --serve), and check the endpoints", False)
+
+    def _at(self) -> str:
+        return f" ({self._where})" if self._where else ""
 
     def estimate_frame(self, i: int, K: np.ndarray, rgb: np.ndarray | None = None) -> list[HandObservation]:
         if rgb is None:
@@ -252,3 +290,59 @@ class RemoteHands:
 
     def __exit__(self, *exc):
         self.close()
+
+
+# ----------------------------------------------------------------------------- per video
+
+def client_zenoh_config(connect=()):
+    """The client's session: ``connect`` endpoints, else ``$HRT1_ZENOH_CONNECT`` (a router),
+    else :data:`DEFAULT_ENDPOINT`. It never listens: ``$HRT1_ZENOH_LISTEN`` is the robot side's
+    port, and taking it here would collide."""
+    import dataclasses
+
+    from robot_bridge.session import ZenohConfig
+
+    env = ZenohConfig.from_env()
+    return dataclasses.replace(env, connect=tuple(connect) or env.connect or (DEFAULT_ENDPOINT,), listen=())
+
+
+class RemoteHandSource:
+    """``understand``'s hand source over a worker: ``source(i, rgb, K, depth)`` -> hands.
+
+    Sends the frame index (the oracle and per-frame result files need it) and the depth, and
+    ``reset`` with the first frame (a new video: the worker forgets the hand it followed).
+    Gives up with :class:`HandsWorkerGone` when no worker was reachable for the whole first
+    timeout (absent from the start: one clear error, not one timeout per frame), or after
+    ``max_misses`` consecutive unanswered frames (lost mid-run); a single slow frame, or an
+    error reply (the worker is alive), is only that frame's error.
+    """
+
+    def __init__(self, session, prefix: str = DEFAULT_PREFIX, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 max_misses: int = DEFAULT_MAX_MISSES):
+        if max_misses < 1:
+            raise InputError(f"max_misses must be >= 1, got {max_misses}")
+        self.client = RemoteHands(session, prefix, timeout_s)
+        self.client.reset()
+        self.max_misses = int(max_misses)
+        self.answered = 0  # frames the worker answered (hands or an error)
+        self.misses = 0  # consecutive frames without an answer
+
+    def __call__(self, i: int, rgb: np.ndarray, K: np.ndarray | None, depth: np.ndarray | None = None):
+        try:
+            hands = self.client.estimate(rgb, K, depth, frame=i)
+        except HandsWorkerTimeout as exc:
+            self.misses += 1
+            if not self.answered and not exc.worker_seen:
+                raise HandsWorkerGone(f"{exc}; hands not estimated") from exc
+            if self.misses >= self.max_misses:
+                raise HandsWorkerGone(f"{exc}; {self.misses} frames in a row unanswered: "
+                                      "the worker is gone, the remaining frames were not asked") from exc
+            raise
+        except RemoteHandsError:
+            self.misses, self.answered = 0, self.answered + 1
+            raise
+        self.misses, self.answered = 0, self.answered + 1
+        return hands
+
+    def close(self) -> None:
+        self.client.close()

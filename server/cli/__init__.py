@@ -32,7 +32,7 @@ VERBS: dict[str, str] = {
     "worker": "take console jobs over zenoh (a remote GPU box)",
     "demo": "the main job: sample scene + simulated robot + console, prints the URL",
     "understand": "object masks and per-frame 3D hands of a demo (video understanding)",
-    "hands": "the hands of one image (MediaPipe or a HaMeR file), depth-aligned",
+    "hands": "the hands of one image (MediaPipe or a HaMeR file), depth-aligned; --serve: a hands worker",
 }
 
 

@@ -7,27 +7,85 @@ middle 9-12, ring 13-16, pinky 17-20). D is a uint16 millimetre depth PNG, FILE 
 matrix. Without --K only 2D keypoints are given (keypoints_3d null); without --depth the 3D
 placement is the estimator's own (not aligned). ``--hamer`` reads a HaMeR output file instead
 of running the detector.
+
+``hrt1 hands --serve [--listen tcp/0.0.0.0:7461]`` serves an estimator as a zenoh hands worker
+(pipeline/hands/remote.py) until Ctrl-C, for ``hrt1 understand DEMO --hands remote --connect
+tcp/THIS-HOST:7461`` elsewhere: MediaPipe by default, or ``--backend oracle --truth SCENE/truth``
+(a synthetic scene's hand, for checks). Any other estimator (HaMeR on a GPU) is served the same
+way from Python: ``HandsWorker(estimator, session)``.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("hands", help="the hands of one image (MediaPipe or a HaMeR file), depth-aligned",
+    p = subparsers.add_parser("hands", help="the hands of one image (MediaPipe or a HaMeR file), depth-aligned; --serve: a zenoh hands worker",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("image", type=Path, help="colour image (PNG / JPEG)")
+    p.add_argument("image", type=Path, nargs="?", help="colour image (PNG / JPEG)")
     p.add_argument("--depth", type=Path, help="uint16 millimetre depth PNG, registered to the image")
     p.add_argument("--K", type=Path, help="3x3 intrinsics text file")
     p.add_argument("--hamer", type=Path, help="HaMeR output .npz for this image (instead of the detector)")
     p.add_argument("--no-tiles", action="store_true", help="MediaPipe on the whole image only (no tiled search)")
     p.add_argument("--json", action="store_true", help="print JSON (default: a short table)")
+    p.add_argument("--serve", action="store_true", help="serve the estimator as a zenoh hands worker until Ctrl-C")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="--serve: zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:7461)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="--serve: also connect to this endpoint (a zenoh router; repeatable)")
+    p.add_argument("--hands-prefix", default=None, help="--serve: key prefix (default hrt1/hands)")
+    p.add_argument("--backend", choices=("mediapipe", "oracle"), default="mediapipe", help="--serve: the estimator")
+    p.add_argument("--truth", type=Path, help="--serve --backend oracle: the synthetic scene's truth folder")
     p.set_defaults(func=run)
 
 
+def serve(args) -> int:
+    import signal
+    import threading
+
+    from pipeline.errors import InputError
+    from pipeline.hands.remote import DEFAULT_ENDPOINT, DEFAULT_PREFIX, HandsWorker
+    from robot_bridge.session import ZenohConfig, open_session
+
+    if args.backend == "oracle":
+        from pipeline.hands.oracle import OracleHands
+        from pipeline.synth.truth import load_truth
+
+        if args.truth is None:
+            raise InputError("--backend oracle needs --truth SCENE/truth")
+        estimator = OracleHands(load_truth(args.truth))
+    else:
+        from pipeline.hands.mediapipe_backend import MediaPipeHands
+
+        estimator = MediaPipeHands()
+    cfg = ZenohConfig.from_env(listen=args.listen, connect=args.connect)
+    if not cfg.listen and not cfg.connect:
+        cfg = ZenohConfig(listen=(DEFAULT_ENDPOINT,))
+    session = open_session(cfg)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    worker = HandsWorker(estimator, session, args.hands_prefix or DEFAULT_PREFIX, args.backend)
+    print(f"hrt1 hands: {args.backend} worker serving {worker.key} (listen {list(cfg.listen)}, connect "
+          f"{list(cfg.connect)}); Ctrl-C stops it", flush=True)
+    try:
+        stop.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        worker.close()
+        session.close()
+    return 0
+
+
 def run(args) -> int:
+    if args.serve:
+        return serve(args)
+    if args.image is None:
+        print("hrt1 hands: error: give IMAGE (or --serve)", file=sys.stderr)
+        return 2
     import numpy as np
 
     from pipeline.demo_store import read_depth_mm, read_intrinsics, read_rgb

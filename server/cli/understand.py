@@ -11,6 +11,12 @@ earlier run's) is not segmented: those masks are used, and never overwritten; ``
 segments it anew and moves the old masks, whole, to ``out/masks.prev/<object>/<timestamp>/``.
 Problems of single frames (no hand, missing depth, no object at the prompt) are reported per
 frame and never stop the run.
+
+``--hands remote --connect tcp/GPU:7461``: a hands worker on another machine (``hrt1 hands
+--serve`` there) estimates the hands; ``--hands-prefix`` is its key prefix, ``--hands-timeout``
+the seconds one frame may take. A frame it does not answer is that frame's message; if no worker
+answers the first frame within the timeout, or 3 frames in a row go unanswered, the hands stop
+there (the objects still run and are written) and the command exits 1 naming the key and endpoint.
 """
 from __future__ import annotations
 
@@ -24,8 +30,14 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("understand", help="object masks and per-frame 3D hands of a demo",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("demo", type=Path, help="demo folder")
-    p.add_argument("--hands", choices=("mediapipe", "hamer", "oracle", "none"), default="mediapipe",
+    p.add_argument("--hands", choices=("mediapipe", "hamer", "oracle", "remote", "none"), default="mediapipe",
                    help="hand backend (default mediapipe)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="--hands remote: zenoh endpoint of the hands worker (repeatable; default "
+                        "$HRT1_ZENOH_CONNECT, else tcp/127.0.0.1:7461)")
+    p.add_argument("--hands-prefix", default=None, help="--hands remote: the worker's key prefix (default hrt1/hands)")
+    p.add_argument("--hands-timeout", type=float, default=None, metavar="S",
+                   help="--hands remote: seconds one frame may take (default 10)")
     p.add_argument("--objects", choices=("classical", "hf", "oracle", "none"), default="classical",
                    help="object backend (default classical)")
     p.add_argument("--prompt", action="append", default=[], metavar="NAME=BOX",
@@ -81,10 +93,15 @@ def run(args) -> int:
     from pipeline.understand import UnderstandConfig, understand
 
     demo = open_demo(args.demo, check="structure")
+    remote = {"hands_connect": tuple(args.connect)}
+    if args.hands_prefix:
+        remote["hands_prefix"] = args.hands_prefix
+    if args.hands_timeout is not None:
+        remote["hands_timeout_s"] = args.hands_timeout
     config = UnderstandConfig(hands=args.hands, objects=args.objects, search_every=args.search_every,
                               hamer_dir=str(args.hamer_dir) if args.hamer_dir else None,
                               hand_occluders=args.hand_occluders, resegment=args.resegment,
-                              hf_dino=args.dino, hf_sam2=args.sam2)
+                              hf_dino=args.dino, hf_sam2=args.sam2, **remote)
     prompts = parse_prompts(args.prompt) if args.prompt else (truth_prompts(demo) if args.prompts_from_truth else None)
     bars: dict[str, tqdm] = {}
 
@@ -121,4 +138,6 @@ def run(args) -> int:
             print(f"  frame {m['frame_id']}: {m['stage']}: {m['message']}")
         if len(shown) > 20:
             print(f"  ... {len(shown) - 20} more messages in {demo.out_dir / 'understand.json'}")
-    return 0
+    for stage, why in result.errors.items():  # the other stages' results above are written
+        print(f"hrt1 understand: error: {stage}: {why}", file=sys.stderr)
+    return 1 if result.errors else 0
