@@ -8,13 +8,17 @@ from pipeline.errors import InputError
 from pipeline.objects import ClassicalSegmenter, Prompt, iou, mask_box
 
 
-@pytest.fixture(scope="module")
-def move_box(tmp_path_factory):
+def _scene(tmp_path_factory, task: str, seed: int, frames: int):
     from pipeline.synth import SynthConfig, generate
 
-    out = tmp_path_factory.mktemp("objects") / "move_box"
-    generate("move_box", 2, out, SynthConfig(frames=50, live_frames=2))
+    out = tmp_path_factory.mktemp("objects") / task
+    generate(task, seed, out, SynthConfig(frames=frames, live_frames=2))
     return out
+
+
+@pytest.fixture(scope="module")
+def move_box(tmp_path_factory):
+    return _scene(tmp_path_factory, "move_box", 2, 50)
 
 
 def test_prompt_parsing():
@@ -49,11 +53,7 @@ def test_default_masks_track_the_moved_box_with_iou_0_8(move_box):
 
 @pytest.fixture(scope="module")
 def box_on_plate(tmp_path_factory):
-    from pipeline.synth import SynthConfig, generate
-
-    out = tmp_path_factory.mktemp("objects") / "box_on_plate"
-    generate("box_on_plate", 0, out, SynthConfig(frames=50, live_frames=2))
-    return out
+    return _scene(tmp_path_factory, "box_on_plate", 0, 50)
 
 
 def test_default_masks_keep_the_lifted_box_and_the_plate_under_it_with_iou_0_8(box_on_plate):
@@ -151,3 +151,28 @@ def test_pose_support_counts_what_the_camera_sees_through(move_box):
     assert at.matched >= 0.9 * at.visible and at.through <= 0.01 * at.visible
     assert near.through >= 0.8 * near.visible and near.score() < 0 < at.score()
     assert far.through <= 0.05 * far.visible and far.occluded >= 0.8 * far.visible
+
+
+@pytest.fixture(scope="module")
+def toy_in_bin(tmp_path_factory):
+    return _scene(tmp_path_factory, "toy_in_bin", 0, 100)
+
+
+def test_default_masks_follow_a_toy_carried_under_the_hand_into_a_bin(toy_in_bin):
+    """A small toy, 75-87 % hidden by the hand that carries it and by the bin's wall while it is
+    lowered in: followed through it (rotation held, the hand's colours and depth in front of it
+    not taken for it), and whole again in the bin once the hand has gone."""
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(toy_in_bin), open_demo(toy_in_bin / "demo")
+    toy = truth.object_names[0]
+    prompt = Prompt(box=mask_box(truth.mask("demo", 0, toy)))
+    (track,) = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
+                                          [(toy, prompt)], demo.K)
+    ious = np.array([iou(m, truth.mask("demo", i, toy)) for i, m in enumerate(track.masks)])
+    hidden = truth.demo["occlusion"][:, 0] >= 0.7
+    assert hidden.sum() >= 25  # the toy is mostly hidden for a good part of this demo
+    assert ious.mean() >= 0.72, ious.round(2)
+    assert ious[hidden].mean() >= 0.35 and ious[hidden].min() >= 0.1, ious[hidden].round(2)
+    assert ious[-5:].min() >= 0.85, ious[-5:].round(2)

@@ -15,8 +15,13 @@ No learned model, CPU only (OpenCV):
    of the last mask's pixels gives in 3D, and, when mostly hidden, the motion of what covers it
    (a carried object moves with the hand). The pose the depth supports best wins: matched
    model points minus 3x those the camera sees through (:class:`.rigid.PoseSupport`; points
-   hidden behind something nearer count for nothing). A model ICP lost is looked for by colour
-   around its last place, and over the whole image when the camera sees through a fifth of it.
+   hidden behind something nearer count for nothing). Pixels coloured like what was seen in
+   front of the model (the hand's colours, never the model's own) give ICP no correspondences.
+   A mostly hidden object (a carried toy under the hand that holds it) keeps its rotation, ICP
+   moves only its position, and depth in front of it pulls it less (a finger on it is not its
+   surface). A model ICP lost is looked for by colour around its last place (up to 0.1 m away),
+   and over the whole image when the camera sees through a fifth of it; a found pose is taken
+   only where the camera sees through almost none of it and sees as much of it as usual.
    The moved model is rendered: its pixels are the object
    where the sensor sees the model's depth, an occluder where it sees something nearer (the
    hand), or where a pixel joining such an occluder looks more like the colours seen in front
@@ -92,11 +97,15 @@ class ClassicalConfig:
     rigid_colour_win_px: int = 2  # [px] ... to any model colour within this of the pixel
     rigid_colour_ratio: float = 0.7  # ... else an occluder if this x nearer the colours seen in front of the model
     rigid_search_px: int = 48  # [px] a lost model is looked for by colour this far around (0: never)
+    rigid_hidden_hold: float = 0.5  # hidden: what covered it last frame was this x its mask (rotation held)
+    rigid_hidden_front_huber_m: float = 0.001  # [m] hidden: ICP's Huber knee where the sensor sees something in front
+    rigid_search_max_m: float = 0.1  # [m] ... and taken only within this of where ICP left it
     rigid_search_below: float = 0.8  # ... when ICP matches less than this x its running fraction
     rigid_keep_frac: float = 0.6  # GrabCut's mask is refused when it keeps less than this of the model's
     rigid_through_weight: float = 3.0  # pose choice: matched - this x seen-through model points (rigid.PoseSupport)
     rigid_relocate: bool = True  # a lost model (below) is looked for by colour over the whole image
     rigid_lost_through: float = 0.2  # ... lost: the camera sees through more than this share of the visible model
+    rigid_occluder_colour: bool = True  # pose: pixels coloured like what was in front of the model are left out
     rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (edges, unseen faces)
 
 
@@ -445,6 +454,11 @@ class ClassicalSegmenter:
         H, W = rgb.shape[:2]
         msg = ""
         ex_pose = exclude
+        if c.rigid_occluder_colour and model.front is not None and model.front.any():
+            # the hand that covered it is likely still there, touching it: its colour gives no correspondences
+            hand = _occluder_coloured(rgb, model, prev | model.front, c)
+            if hand is not None:
+                ex_pose = hand if exclude is None else (exclude | hand)
         # the object stayed, kept its velocity, or moved as the flow says: ICP from each, the best wins
         starts = [model.T]
         if model.T_prev is not None:
@@ -464,9 +478,16 @@ class ClassicalSegmenter:
             sup = pose_support(model, T, pm, ex_pose)
             return T, frac, rms, T0, sup.score(c.rigid_through_weight), sup.visible, sup.through
 
+        # mostly hidden (what covered it last frame was at least half its mask): the rotation is held
+        # (each start moves the model's centre as it says) and what is in front pulls less
+        hidden = model.front is not None and model.front.sum() >= c.rigid_hidden_hold * max(int(prev.sum()), 1)
+        runs = [(T0, True) for T0 in starts]
+        if hidden:  # ... and, as it may be turning (a towel wiped round), ICP free from the flow's start
+            runs = [(_with_rotation(T0, model.T, model.X_mid), False) for T0 in starts] + runs[-1:]
         best = None
-        for T0 in starts:
-            cand = judged(*icp(model, T0, pm, ex_pose), T0)
+        for T0, free in runs:
+            cand = judged(*icp(model, T0, pm, ex_pose, rotate=free,
+                               front_huber_m=c.rigid_hidden_front_huber_m if hidden else None), T0)
             margin = 0.02 * max(cand[5], 1)  # of the visible model: within it, the smaller rms
             if best is None or cand[4] > best[4] + margin or (cand[4] >= best[4] - margin and cand[2] < best[2]):
                 best = cand
@@ -475,20 +496,23 @@ class ClassicalSegmenter:
             T_s = search_shift(model, best[0], pm, rgb, c.rigid_search_px)  # look around by colour
             if T_s is not None:
                 cand = judged(*icp(model, T_s, pm, ex_pose), T_s)
-                if cand[1] > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref) and cand[4] > best[4]:
-                    best = cand  # found again
-        if c.rigid_relocate and best[5] > 0 and best[6] > c.rigid_lost_through * best[5]:
+                if (cand[1] > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref) and cand[4] > best[4]
+                        and cand[6] <= 0.05 * cand[5] and _moved_by(best[0], cand[0], model) <= c.rigid_search_max_m):
+                    best = cand  # found again (not sunk into another surface, nor flown off)
+        if c.rigid_relocate and best[5] > 0 and (best[6] > c.rigid_lost_through * best[5] or lost):
             # the camera sees through much of the model: lost (it was carried off under a hand);
             # looked for by colour over the whole image, kept where the depth agrees better
             T_s = search_shift(model, best[0], pm, rgb, max(H, W))
             if T_s is not None:
                 cand = judged(*icp(model, T_s, pm, ex_pose), T_s)
-                if cand[4] > best[4] + 0.05 * max(cand[5], 1) and cand[6] <= c.rigid_lost_through * cand[5]:
+                if (cand[4] > best[4] + 0.05 * max(cand[5], 1) and cand[6] <= 0.05 * cand[5]
+                        and cand[1] >= c.rigid_search_below * model.frac_ref):  # seen as it usually is
                     best = cand
         T, frac, rms, T0 = best[:4]
-        if np.isfinite(rms):
+        if np.isfinite(rms) and not hidden:  # (how much of it is usually seen: not learnt while hidden)
             model.frac_ref = frac if model.frac_ref >= 1.0 else 0.9 * model.frac_ref + 0.1 * frac
-        if frac < c.rigid_min_inliers or not np.isfinite(rms):
+        held = hidden and best[5] > 0 and best[6] <= 0.05 * best[5]  # little seen, but nothing contradicts it
+        if (frac < c.rigid_min_inliers and not held) or not np.isfinite(rms):
             T = starts[-1]
             msg = f"rigid model: ICP matched {frac:.0%} of the visible model (its start pose kept)"
         model.T_prev, model.T, model.inlier_frac, model.rms = model.T, T, frac, rms
@@ -511,7 +535,10 @@ class ClassicalSegmenter:
         if col is not None:  # something else in front, at the object's depth (a finger touching it)
             lab = to_lab(np.ascontiguousarray(rgb[y0:y1, x0:x1]))
             front = occluded if ex is None else (occluded | ex)
-            remember_occluder(model, lab[front])
+            occ_lab = lab[front]
+            if model.lab is not None and len(occ_lab):  # never the model's own colours (a pose behind the object)
+                occ_lab = occ_lab[nearest_colour(occ_lab, _model_colours(model)) > c.rigid_colour_min]
+            remember_occluder(model, occ_lab)
             unlike = np.zeros_like(vis)
             if model.occluder_lab is not None and len(model.occluder_lab) >= 30 and vis.any():
                 dcol = colour_distance(lab, col, foot, vis, c.rigid_colour_win_px)
@@ -582,6 +609,48 @@ class ClassicalSegmenter:
         vis_full[y0:y1, x0:x1] = vis
         model.last_mask = (T.copy(), vis_full, out.copy())
         return out, msg
+
+
+def _model_colours(model: RigidModel, max_samples: int = 300) -> np.ndarray:
+    ml = model.lab
+    if len(ml) > max_samples:
+        ml = ml[np.random.default_rng(0).choice(len(ml), max_samples, replace=False)]
+    return ml
+
+
+def _occluder_coloured(rgb: np.ndarray, model: RigidModel, near: np.ndarray, c: ClassicalConfig,
+                       grow_px: int = 15) -> np.ndarray | None:
+    """(H, W) bool: pixels within ``grow_px`` of ``near`` whose colour is ``rigid_colour_ratio`` x
+    nearer the colours seen in front of the model than any model colour (and not close to one);
+    None without enough samples of either."""
+    if model.occluder_lab is None or len(model.occluder_lab) < 30 or model.lab is None:
+        return None
+    box = mask_box(near)
+    if box is None:
+        return None
+    H, W = rgb.shape[:2]
+    x0, y0, x1, y1 = _roi(box, (H, W), grow_px)
+    at = cv2.dilate(near[y0:y1, x0:x1].astype(np.uint8), _disk(grow_px)).astype(bool)
+    ys, xs = np.nonzero(at)
+    lab = to_lab(np.ascontiguousarray(rgb[y0:y1, x0:x1]))[ys, xs]
+    d_mod = nearest_colour(lab, _model_colours(model))
+    d_occ = nearest_colour(lab, model.occluder_lab)
+    out = np.zeros((H, W), bool)
+    out[ys + y0, xs + x0] = (d_occ < c.rigid_colour_ratio * d_mod) & (d_mod > c.rigid_colour_min)
+    return out
+
+
+def _with_rotation(T: np.ndarray, T_rot: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """The pose with ``T_rot``'s rotation that puts the model point X where ``T`` puts it."""
+    out = T_rot.copy()
+    out[:3, 3] = T[:3, :3] @ X + T[:3, 3] - T_rot[:3, :3] @ X
+    return out
+
+
+def _moved_by(T_a: np.ndarray, T_b: np.ndarray, model: RigidModel) -> float:
+    """[m] how far the model's median point is from pose a to pose b."""
+    X = model.X_mid
+    return float(np.linalg.norm((T_b[:3, :3] - T_a[:3, :3]) @ X + T_b[:3, 3] - T_a[:3, 3]))
 
 
 def _same_pose(T_a: np.ndarray, T_b: np.ndarray, X: np.ndarray, trans_m: float = 0.002,

@@ -185,12 +185,16 @@ def _exp_se3(xi: np.ndarray) -> np.ndarray:
 
 def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | None,
         iters: int = 10, max_points: int = 1500, dist0_m: float = 0.03, dist1_m: float = 0.01,
-        huber_m: float = 0.004, damping: float = 0.05, seed: int = 0) -> tuple[np.ndarray, float, float]:
+        huber_m: float = 0.004, damping: float = 0.05, rotate: bool = True, front_huber_m: float | None = None,
+        seed: int = 0) -> tuple[np.ndarray, float, float]:
     """Projective point-to-plane ICP of ``model`` from ``T0``; (T, inlier fraction, rms [m]).
 
     The correspondence distance shrinks from ``dist0_m`` to ``dist1_m``; ``damping`` (a fraction
     of the inlier count, per unit translation [m] and per unit rotation at 0.1 m) pulls towards
-    ``T0`` so that directions the geometry does not constrain stay at the prior."""
+    ``T0`` so that directions the geometry does not constrain stay at the prior; ``rotate``
+    False holds T0's rotation (a sliver of a mostly hidden object cannot fix a rotation);
+    ``front_huber_m`` the Huber knee of residuals where the sensor sees something in front of the
+    model point (a finger on a held object pulls it towards the camera; what is behind does not lie)."""
     K = pm.K
     H, W = pm.shape
     rng = np.random.default_rng(seed)
@@ -230,11 +234,14 @@ def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | N
         Pi, Q, nq = Pi[good], Q[good], nq[good]
         r = np.einsum("ij,ij->i", nq, Pi - Q)
         rms = float(np.sqrt(np.mean(r ** 2)))
-        w = np.where(np.abs(r) < huber_m, 1.0, huber_m / np.maximum(np.abs(r), 1e-12))
+        knee = np.where(r < 0, front_huber_m, huber_m) if front_huber_m is not None else huber_m
+        w = np.where(np.abs(r) < knee, 1.0, knee / np.maximum(np.abs(r), 1e-12))
         J = np.hstack([np.cross(Pi, nq), nq])  # d r / d(ω, τ) for P -> P + ω×P + τ
         A = (J * w[:, None]).T @ J
         b = -(J * w[:, None]).T @ r
         lam = damping * ng * np.array([0.01, 0.01, 0.01, 1.0, 1.0, 1.0])
+        if not rotate:  # translation only: the start's rotation is held
+            lam[:3] = 1e6 * ng
         A += np.diag(lam)
         b -= lam * xi_acc
         try:
