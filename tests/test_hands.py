@@ -171,6 +171,29 @@ def test_oracle_with_hamer_like_noise_aligned_within_1_5_cm(scene):
     assert np.median(np.concatenate(after)) <= 0.015, np.median(np.concatenate(after))
 
 
+def test_oracle_mostly_hidden_hand_aligned_within_2_cm(scene):
+    """Carry frames where the box hides most of the hand (3 to 5 of 21 keypoints visible): the
+    box's depth under the hand's mask is in front of the hand, an occluder, not the hand's
+    surface. Before the occluders were left out of D_h these frames were 18 to 24 mm off."""
+    from pipeline.demo_store import open_demo
+    from pipeline.hands.oracle import OracleConfig, OracleHands
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(scene), open_demo(scene / "demo")
+    oracle = OracleHands(truth, OracleConfig(noise_px=3.0, depth_bias=(0.10, 0.25), min_visible=3))
+    per_frame = []
+    for i in range(demo.num_frames):
+        if truth.demo["hand_kp_visible"][i].sum() > 5:
+            continue
+        (obs,) = oracle.estimate_frame(i, demo.K)
+        a = align_hand(obs, demo.depth_m(i), demo.K)
+        assert a.aligned, (i, a.notes)
+        per_frame.append(np.median(np.linalg.norm(a.keypoints_3d - truth.demo["hand_kp_c"][i], axis=1)))
+    assert len(per_frame) >= 4
+    assert max(per_frame) <= 0.02, np.round(per_frame, 4)
+    assert np.median(per_frame) <= 0.01, np.round(per_frame, 4)
+
+
 def _toy_hand(z=1.0) -> HandObservation:
     rng = np.random.default_rng(1)
     kp = np.array([0.0, 0.0, z]) + rng.normal(0, 0.03, (21, 3))
@@ -250,3 +273,45 @@ def test_hamer_reader_mirrors_left_hands_and_refuses_mano_only(tmp_path):
     np.savez(tmp_path / "mano.npz", right=np.array([1]), opt_translation=np.zeros((1, 3)))
     with pytest.raises(DemoFormatError, match="MANO"):
         read_hamer(tmp_path / "mano.npz", K_REAL)
+
+
+def _toy_scene(hidden: float, gap: float):
+    """A skeleton hand at 0.9 m over a wall at 1.2 m; a plane ``gap`` in front of the hand's
+    nearest point covers the upper ``hidden`` fraction of its rows."""
+    from pipeline.hands.align import hand_surface, render_front_depth
+
+    h = _toy_hand(0.9)
+    S, r = hand_surface(h, AlignConfig())
+    R = render_front_depth(S, r, K_REAL, (480, 640))
+    hand = np.isfinite(R)
+    depth = np.where(hand, R, 1.2).astype(np.float32)
+    v, u = np.nonzero(hand)
+    depth[v.min() - 5:int(np.percentile(v, 100 * hidden)), u.min() - 5:u.max() + 6] = R[hand].min() - gap
+    return h, hand, depth
+
+
+def test_align_leaves_out_what_is_in_front_of_the_hand():
+    """70 % of the hand's rows behind a plane 3 cm in front of it (the object in the hand):
+    started 20 cm behind or in front, the hand is found, not put on the plane (the old layer
+    start and nearest-point pull put it 4 to 5 cm off)."""
+    h, _, depth = _toy_scene(0.7, 0.03)
+    for sign in (1.0, -1.0):
+        off = h.keypoints_3d.mean(0) * 0.22 * sign
+        a = align_hand(HandObservation(h.keypoints_2d, h.keypoints_3d + off, "right", 0.9), depth, K_REAL)
+        assert a.aligned, a.notes
+        assert np.linalg.norm(a.keypoints_3d.mean(0) - h.keypoints_3d.mean(0)) < 0.01
+        assert a.alignment["matched"] >= AlignConfig().min_matched and a.alignment["occluded"] > 0
+
+
+def test_align_flags_a_hand_the_depth_does_not_see():
+    """No readings on the hand itself (a wall behind it): no depth supports the hand anywhere on
+    its ray, so it is not aligned and the note says so (the old code put it on the wall)."""
+    h, hand, _ = _toy_scene(0.0, 0.0)
+    depth = np.where(hand, 0.0, 1.2).astype(np.float32)
+    off = h.keypoints_3d.mean(0) * 0.1
+    moved = HandObservation(h.keypoints_2d, h.keypoints_3d + off, "right", 0.9)
+    a = align_hand(moved, depth, K_REAL)
+    assert not a.aligned
+    assert "too weak" in a.notes[-1] and "not aligned" in a.notes[-1]
+    assert np.array_equal(a.keypoints_3d, moved.keypoints_3d)
+    assert np.array_equal(a.translation_after, a.translation_before)

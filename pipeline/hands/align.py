@@ -1,7 +1,7 @@
 r"""Depth alignment of a hand (the HRT1 paper's Eq. 1).
 
 An RGB hand estimator places the hand in depth only by a size prior (MediaPipe) or by a weak
-perspective camera (HaMeR, often 0.1 to 0.4 m off). With the depth image the translation is
+perspective camera (HaMeR, often 0.1 to 0.6 m off). With the depth image the translation is
 fixed as
 
 .. math::
@@ -9,27 +9,59 @@ fixed as
     t^* = \arg\min_t \; \lambda \sum_{p \in D_h} d\big(p, \mathcal{H} + t\big)^2
           + \sum_j \big\| \pi(X_j + t) - x_j \big\|^2
 
-where :math:`D_h` are the depth points under the hand's mask (the projected hand),
-:math:`d(p, \mathcal{H} + t)` the distance of depth point p to the nearest point of the
-translated hand surface, :math:`X_j` the 21 keypoints, :math:`x_j` their 2D positions (the
-detector's, or the estimator's own projection) and :math:`\pi` the pinhole projection.
+where :math:`D_h` are the depth points seen on the hand (below), :math:`d(p, \mathcal{H} + t)`
+the distance of depth point p to the nearest point of the translated hand surface, :math:`X_j`
+the 21 keypoints, :math:`x_j` their 2D positions (the detector's, or the estimator's own
+projection) and :math:`\pi` the pinhole projection.
 
 The hand surface :math:`\mathcal{H}` is the mesh's vertices for mesh hands (HaMeR) and, for
 keypoint hands (MediaPipe, the oracle), points sampled along the bones and over the palm with a
 radius (a capsule skeleton: d = | |p - s| - r |).
 
-Robustness:
+Which depth points are the hand's (:math:`D_h`). Under the hand's mask (the projected hand)
+the sensor sees the hand only where nothing is in front of it: a hand behind or under the
+object it carries shows a few fingers, and the rest of its mask is the object. A depth point
+*nearer* than the hand's rendered front surface :math:`R_t` at its pixel is an occluder
+(consistent with the hand being there, but no evidence of where): with :math:`M_t` the mask and
+:math:`\tau` = ``occluder_tol_m``,
 
-- depth holes: zero readings are not points;
-- background behind the fingers, the object in the hand, an arm: the masked depths are grouped
-  into depth layers (gaps > ``layer_gap``); the layer used for the start is the largest, or a
-  nearer one holding at least ``front_layer_ratio`` of it (a hand is in front of what is
-  behind it); then a robust loss (soft-L1, scale ``f_scale_m``) keeps far points from pulling;
-- a start along the viewing ray of the hand's centre (keeps the 2D position), then two rounds
-  of mask -> solve, so the mask follows the hand.
+.. math::
+
+    D_h(t) = \{\, p \in M_t :\; p_z \ge R_t(\pi(p)) - \tau,\;
+             \big| d(p, \mathcal{H} + t) \big| < w \,\}
+
+(:math:`w` = ``layer_gap`` in the first round, ``trim_m`` after it: the background seen past
+the fingers is left out too). :math:`D_h` is fixed from the current t before each solve (as in
+ICP) and formed again for the next round. Without that rule the points of the object in front
+pull a mostly hidden hand onto the object's surface (2 to 8 cm off).
+
+The start. Eq. 1 is solved locally, so the start must be in the right depth layer: the hand is
+placed along the viewing ray of its centre (its 2D position kept) where the depth supports it
+best (:func:`hand_support`): surface samples *matched* (seen at their depth) minus
+``through_weight`` x samples *seen through* (the sensor sees something behind them: the hand
+cannot be there); samples behind something nearer (*occluded*) count for nothing, so a hand
+behind the object it holds is not pulled onto the object (its visible fingers would be seen
+through) and a hand in front of a wall is not pushed into it (the wall matches only the rim).
+The hypotheses keep the estimate's size, its image (the hand scaled about the camera centre:
+HaMeR's weak perspective fixes the hand's image better than its size) or half way between
+(``search_size_mix``); the search spans ``max_shift`` either side.
+
+Then: solve, two median projective depth steps along the ray (:func:`_projective_depth_step`,
+the direction nearest-point distances measure worst), and two more rounds of mask -> D_h ->
+solve so the mask follows the hand; a later round that the depth supports less than the one
+before (matched - ``through_weight`` x seen through) is not taken.
+
+Too weak: when fewer than ``min_matched`` surface samples are seen at the aligned hand's depth
+(the hand hidden, or only holes), the hand is returned unchanged with ``aligned=False`` and a
+note (how many samples matched, were hidden, were seen through), as when depth is missing or
+fewer than ``min_points`` points are under the mask: the translation is not invented.
+
+Other robustness: zero depth readings are not points; a robust loss (soft-L1, scale
+``f_scale_m``) keeps far points from pulling.
 
 Residuals are scaled as ``d / sigma_depth`` and ``r / sigma_px``, so ``λ`` is
-``(sigma_px / sigma_depth)^2`` in the equation above (``lambda_depth`` multiplies it).
+``(sigma_px / sigma_depth)^2`` in the equation above (``lambda_depth`` multiplies it; the depth
+term weighs as ``points_ref`` points however many :math:`D_h` holds).
 """
 from __future__ import annotations
 
@@ -63,13 +95,19 @@ class AlignConfig:
     mask_dilate_px: int = 1  # hand mask growth [px]
     min_points: int = 15  # fewer masked depth points: not aligned
     max_points: int = 3000  # subsample above this
-    layer_gap: float = 0.04  # [m] depth gap that separates layers
-    front_layer_ratio: float = 0.35
+    layer_gap: float = 0.04  # [m] first round: points this far from the hand's surface are left out
     rounds: int = 3
     trim_m: float = 0.015  # [m] after the first round, points farther than this from the hand are dropped
     projective_steps: int = 2  # after the first solve: median rendered-vs-measured depth steps
     wrist_skip: float = 0.5  # the mask leaves out this fraction of the palm next to the wrist
     max_shift: float = 1.0  # [m] a solved shift larger than this is refused
+    # visibility (see the module docstring): matched / occluded / seen-through surface samples
+    support_tol_m: float = 0.015  # [m] a surface sample within this of the measured depth is matched
+    through_weight: float = 3.0  # start search: score = matched - this x seen-through
+    search_step_m: float = 0.01  # [m] start search step along the ray (+- max_shift), then step / 4
+    search_size_mix: tuple[float, ...] = (0.0, 0.5, 1.0)  # start: 0 keeps the estimate's size, 1 its image
+    occluder_tol_m: float = 0.01  # [m] a point this much nearer than the hand's surface: an occluder
+    min_matched: int = 8  # fewer surface samples matched by the depth at t*: too weak, not aligned
 
 
 def hand_surface(obs: HandObservation, config: AlignConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -140,27 +178,95 @@ def hand_mask(obs: HandObservation, K: np.ndarray, shape: tuple[int, int], t: np
 
 def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) [m] of the valid depth pixels under ``mask``."""
+    return _backproject_px(depth_m, K, mask)[0]
+
+
+def _backproject_px(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`backproject`, and the rows and columns of the points' pixels."""
     v, u = np.nonzero(mask & (depth_m > 0))
     z = depth_m[v, u].astype(np.float64)
-    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1), v, u
 
 
-def _front_layer(z: np.ndarray, config: AlignConfig) -> np.ndarray:
-    """Bool selection of the depth layer the hand most likely is (see the module docstring)."""
-    order = np.argsort(z)
-    zs = z[order]
-    cuts = np.nonzero(np.diff(zs) > config.layer_gap)[0] + 1
-    bounds = np.concatenate([[0], cuts, [len(zs)]])
-    sizes = np.diff(bounds)
-    big = int(np.argmax(sizes))
-    pick = big
-    for k in range(big):
-        if sizes[k] >= config.front_layer_ratio * sizes[big] and sizes[k] >= config.min_points:
-            pick = k
-            break
-    sel = np.zeros(len(z), bool)
-    sel[order[bounds[pick]:bounds[pick + 1]]] = True
-    return sel
+@dataclasses.dataclass(frozen=True)
+class HandSupport:
+    """How the depth image agrees with the hand surface at a shift, over the surface samples that
+    project inside the image onto a depth reading: ``matched`` within ``support_tol_m`` of the
+    measured depth (the sensor sees the hand there), ``occluded`` behind something nearer (the
+    object in the hand, an occluder, the hand's own front: consistent with the placement, no
+    evidence for it), ``through`` in front of what the sensor sees (the camera sees through the
+    hand there: evidence against the placement). ``soft``: matched samples weighted
+    ``1 - (residual / tol)^2``, a peaked version of ``matched`` for the start search."""
+
+    matched: np.ndarray
+    occluded: np.ndarray
+    through: np.ndarray
+    soft: np.ndarray
+
+
+def hand_support(S: np.ndarray, radii: np.ndarray, shifts: np.ndarray, depth_m: np.ndarray, K: np.ndarray,
+                 tol_m: float, scales: np.ndarray | None = None) -> HandSupport:
+    """:class:`HandSupport` of the surface samples ``S`` (radius ``radii``: a sample's front is
+    its centre's depth minus its radius) moved to ``scales[c] * S + shifts[c]`` for each of the C
+    candidates (shifts (C, 3) [m], scales (C,), default 1): arrays of shape (C,)."""
+    shifts = np.atleast_2d(shifts)
+    k = np.ones(len(shifts)) if scales is None else np.asarray(scales, np.float64)
+    if len(shifts) == 1 and len(k) > 1:
+        shifts = np.repeat(shifts, len(k), axis=0)
+    H, W = depth_m.shape
+    P = k[:, None, None] * S[None] + shifts[:, None]
+    radii = k[:, None] * radii[None]
+    z = P[..., 2]
+    zc = np.maximum(z, 1e-6)
+    u = np.rint(P[..., 0] / zc * K[0, 0] + K[0, 2]).astype(np.int64)
+    v = np.rint(P[..., 1] / zc * K[1, 1] + K[1, 2]).astype(np.int64)
+    ins = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (z > 0.05)
+    zs = np.where(ins, depth_m[np.clip(v, 0, H - 1), np.clip(u, 0, W - 1)], 0.0)
+    ok = ins & (zs > 0)
+    d = zs - (z - radii)
+    matched = ok & (np.abs(d) <= tol_m)
+    soft = np.where(matched, 1.0 - (d / tol_m) ** 2, 0.0).sum(axis=1)
+    return HandSupport(matched.sum(axis=1), (ok & (d < -tol_m)).sum(axis=1),
+                       (ok & (d > tol_m)).sum(axis=1), soft)
+
+
+def _support_score(S, radii, t, depth_m, K, config) -> float:
+    sup = hand_support(S, radii, t, depth_m, K, config.support_tol_m)
+    return float(sup.soft[0] - config.through_weight * sup.through[0])
+
+
+def _ray_search(S: np.ndarray, radii: np.ndarray, c: np.ndarray, depth_m: np.ndarray, K: np.ndarray,
+                config: AlignConfig) -> tuple[np.ndarray, float]:
+    """The start: the depth along the viewing ray of the hand's centre ``c`` at which the depth
+    image supports the hand best, soft-matched - ``through_weight`` x seen-through (see
+    :class:`HandSupport`), over +- ``max_shift`` in steps of ``search_step_m``, then a quarter
+    step about the best. At each depth the hand is tried with its own size (moved along the
+    ray: the oracle's error, a rigid slide), with the image the RGB estimator saw (scaled about
+    the camera centre, every sample's pixel kept: HaMeR's weak perspective fixes the image
+    better than the size) and half way (``search_size_mix``: 0, 1, 0.5). A hand behind the
+    object it holds is not pulled onto the object (its fingers seen behind it would be seen
+    through), a hand in front of a wall not pushed into it (the wall only matches the rim).
+    Returns the shift that brings the (unscaled) hand's centre to that depth, and the number
+    of samples matched there."""
+    def best_of(s: np.ndarray):
+        s = s[c[2] + s > 0.1]
+        best = (-np.inf, 0.0, 0.0)
+        for a in config.search_size_mix:
+            k = 1.0 + a * s / c[2]
+            # k * c + T: the centre at depth c_z + s
+            T = c[None] * ((s / c[2])[:, None] - (k - 1.0)[:, None])
+            sup = hand_support(S, radii, T, depth_m, K, config.support_tol_m, scales=k)
+            score = sup.soft - config.through_weight * sup.through
+            j = int(np.argmax(score))
+            if score[j] > best[0]:
+                best = (float(score[j]), float(s[j]), float(sup.matched[j]))
+        return best
+
+    step = config.search_step_m
+    _, s0, _ = best_of(np.arange(-config.max_shift, config.max_shift + 0.5 * step, step))
+    _, s1, matched = best_of(s0 + np.arange(-step, step + 1e-9, step / 4))  # finer about the best
+    return c * (s1 / c[2]), matched
 
 
 def render_front_depth(S: np.ndarray, radii: np.ndarray, K: np.ndarray, shape: tuple[int, int],
@@ -168,40 +274,48 @@ def render_front_depth(S: np.ndarray, radii: np.ndarray, K: np.ndarray, shape: t
     """Depth [m] of the hand's nearest surface per pixel (inf where it is not), from surface
     samples ``S`` of radius ``radii`` (spheres; radius 0 = mesh vertices splatted ``splat_m``)."""
     H, W = shape
-    zbuf = np.full((H, W), np.inf)
+    zbuf = np.full(H * W, np.inf)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    for (x, y, z), r in zip(S, radii):
-        if z <= 0.05:
-            continue
-        rr = max(r, splat_m)
-        u, v = fx * x / z + cx, fy * y / z + cy
-        ru = rr * fx / z
-        u0, u1 = int(np.floor(u - ru)), int(np.ceil(u + ru))
-        v0, v1 = int(np.floor(v - ru)), int(np.ceil(v + ru))
-        if u1 < 0 or v1 < 0 or u0 >= W or v0 >= H:
-            continue
-        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W - 1), min(v1, H - 1)
-        uu, vv = np.meshgrid(np.arange(u0, u1 + 1), np.arange(v0, v1 + 1))
-        rho2 = ((uu - u) * z / fx) ** 2 + ((vv - v) * z / fy) ** 2
-        inside = rho2 <= rr * rr
-        zz = z - (np.sqrt(np.maximum(r * r - rho2, 0.0)) if r > 0 else 0.0)
-        zz = np.where(inside, zz, np.inf)
-        np.minimum(zbuf[v0:v1 + 1, u0:u1 + 1], zz, out=zbuf[v0:v1 + 1, u0:u1 + 1])
-    return zbuf
+    S = np.asarray(S, np.float64)
+    radii = np.asarray(radii, np.float64)
+    front = S[:, 2] > 0.05
+    S, radii = S[front], radii[front]
+    rr = np.maximum(radii, splat_m)
+    u, v = fx * S[:, 0] / S[:, 2] + cx, fy * S[:, 1] / S[:, 2] + cy
+    ru = rr * max(fx, fy) / S[:, 2]
+    order = np.argsort(ru)  # chunks of similar footprint: a small pixel box each
+    for c in range(0, len(order), 256):
+        k = order[c:c + 256]
+        m = int(np.ceil(ru[k].max())) + 1
+        d = np.arange(-m, m + 1, dtype=np.float64)
+        uu = np.floor(u[k])[:, None, None] + d[None, None, :]
+        vv = np.floor(v[k])[:, None, None] + d[None, :, None]
+        z = S[k, 2][:, None, None]
+        rho2 = ((uu - u[k][:, None, None]) * z / fx) ** 2 + ((vv - v[k][:, None, None]) * z / fy) ** 2
+        inside = (rho2 <= (rr[k] ** 2)[:, None, None]) & (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+        zz = z - np.sqrt(np.maximum((radii[k] ** 2)[:, None, None] - rho2, 0.0))
+        uu, vv = np.broadcast_to(uu, inside.shape)[inside], np.broadcast_to(vv, inside.shape)[inside]
+        np.minimum.at(zbuf, (vv * W + uu).astype(np.int64), zz[inside])
+    return zbuf.reshape(H, W)
 
 
 def _projective_depth_step(t: np.ndarray, kp: np.ndarray, S: np.ndarray, radii: np.ndarray,
                            depth_m: np.ndarray, K: np.ndarray, obs: HandObservation,
                            config: AlignConfig) -> np.ndarray:
     """Slide the hand along the viewing ray by the median per-pixel difference between the
-    measured depth and the hand's rendered front surface (in its mask, within ``layer_gap``).
+    measured depth and the hand's rendered front surface, over the pixels of its mask that are
+    neither occluders (nearer by more than ``occluder_tol_m``) nor background (farther by more
+    than ``layer_gap``), within ``layer_gap`` of their median.
 
     Nearest-point distances hardly change when a surface seen at a slant slides along the view
     direction (the hand is often seen edge-on from a robot's head): this projective term
-    measures exactly that direction, and its median ignores the arm or an object in front."""
+    measures exactly that direction."""
     R = render_front_depth(S + t, radii, K, depth_m.shape)
     m = hand_mask(obs, K, depth_m.shape, t, config) & np.isfinite(R) & (depth_m > 0)
     diff = depth_m[m].astype(np.float64) - R[m]
+    # what is nearer than the hand's surface is an occluder (no evidence of the hand's depth),
+    # what is far behind it the background seen past the fingers
+    diff = diff[(diff >= -config.occluder_tol_m) & (diff <= config.layer_gap)]
     if diff.size < config.min_points:
         return t
     med = float(np.median(diff))
@@ -213,13 +327,22 @@ def _projective_depth_step(t: np.ndarray, kp: np.ndarray, S: np.ndarray, radii: 
     return t + c * (s / c[2])
 
 
+def _weak_note(sup: HandSupport, n: int, where: str) -> str:
+    return (f"depth evidence too weak ({where}: {int(sup.matched[0])} of {n} hand surface samples "
+            f"seen at their depth, {int(sup.occluded[0])} hidden behind something nearer, "
+            f"{int(sup.through[0])} seen through): hand not aligned")
+
+
 def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
                config: AlignConfig | None = None, keypoints_2d_ref: np.ndarray | None = None) -> HandObservation:
     """Solve Eq. 1 for ``obs`` and return a copy with keypoints / vertices translated by t*.
 
     ``keypoints_2d_ref``: the 2D targets of the reprojection term (default ``obs.keypoints_2d``).
-    Without depth, or with too few depth points under the hand, the hand is returned unchanged
-    with ``aligned=False`` and a note saying why.
+    Without depth, with too few depth points under the hand, or with too little of the hand seen
+    in the depth (fewer than ``min_matched`` surface samples at their depth: hidden), the hand is
+    returned unchanged with ``aligned=False`` and a note saying why. ``alignment`` holds the
+    solve's statistics, with the support at t* (``matched`` / ``occluded`` / ``through`` surface
+    samples, see :class:`HandSupport`).
     """
     config = config or AlignConfig()
     K = np.asarray(K, dtype=np.float64)
@@ -243,33 +366,43 @@ def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
     w_d = np.sqrt(config.lambda_depth) / config.sigma_depth
     rng = np.random.default_rng(0)
 
-    t = np.zeros(3)  # shift applied to the estimate
-    n_used = 0
+    n0 = int((hand_mask(obs, K, depth_m.shape, np.zeros(3), config) & (depth_m > 0)).sum())
+    if n0 < config.min_points:
+        out.notes.append(f"only {n0} depth points under the hand (holes?): hand not aligned")
+        return out
+    # start: along the viewing ray of the hand's centre, where the depth supports the hand best
+    # t: the shift applied to the estimate
+    t, matched = _ray_search(S, radii, kp.mean(axis=0), depth_m, K, config)
+    if matched < config.min_matched:
+        out.notes.append(_weak_note(hand_support(S, radii, t, depth_m, K, config.support_tol_m), len(S),
+                                    "at any depth along its ray"))
+        return out
+    P_used = np.zeros((0, 3))
     for rnd in range(config.rounds):
         mask = hand_mask(obs, K, depth_m.shape, t, config)
-        P = backproject(depth_m, K, mask)
+        P, pv, pu = _backproject_px(depth_m, K, mask)
         if len(P) < config.min_points:
             if rnd == 0:
                 out.notes.append(f"only {len(P)} depth points under the hand (holes?): hand not aligned")
                 return out
             break
         if len(P) > config.max_points:
-            P = P[rng.choice(len(P), config.max_points, replace=False)]
-        if rnd == 0:
-            layer = _front_layer(P[:, 2], config)
-            # start: move along the viewing ray of the hand's centre so the nearest surface samples
-            # meet the chosen layer's median depth
-            Sz = S[:, 2] - radii
-            front = Sz <= np.percentile(Sz, 40)
-            dz = float(np.median(P[layer, 2]) - np.median(Sz[front]))
-            c = kp.mean(axis=0)
-            t = c * (1.0 + dz / c[2]) - c
-            P_fit = P[layer] if layer.sum() >= config.min_points else P
-        else:
-            # later rounds: all points under the new mask, the robust loss sorts them
-            dist, idx = tree.query(P - t)
-            keep = np.abs(dist - radii[idx]) < config.trim_m
-            P_fit = P[keep] if keep.sum() >= config.min_points else P
+            k = rng.choice(len(P), config.max_points, replace=False)
+            P, pv, pu = P[k], pv[k], pu[k]
+        # D_h: the masked depth points that are not occluders (nearer than the hand's rendered
+        # front surface by more than occluder_tol_m: the object in the hand, an arm in front)
+        R = render_front_depth(S + t, radii, K, depth_m.shape)[pv, pu]
+        keep = ~(np.isfinite(R) & (P[:, 2] < R - config.occluder_tol_m))
+        # ... and near the hand's surface: a wide window in the first round, trim_m after
+        dist, idx = tree.query(P - t)
+        keep &= np.abs(dist - radii[idx]) < (config.layer_gap if rnd == 0 else config.trim_m)
+        if keep.sum() < config.min_points:
+            if rnd == 0:
+                out.notes.append(f"only {int(keep.sum())} depth points on the hand's surface "
+                                 "(the rest nearer: hidden?): hand not aligned")
+                return out
+            break
+        P_fit = P[keep]
 
         w_n = w_d * np.sqrt(min(1.0, config.points_ref / max(len(P_fit), 1)))
 
@@ -281,24 +414,33 @@ def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
 
         sol = least_squares(residuals, t, loss="soft_l1", f_scale=config.f_scale_m * w_n, method="trf",
                             x_scale=0.01, max_nfev=60)
+        if rnd > 0 and (_support_score(S, radii, sol.x, depth_m, K, config)
+                        < _support_score(S, radii, t, depth_m, K, config)):
+            break  # a later round the depth supports less (pulled onto an occluder): keep the last
         t = sol.x
-        n_used = len(P_fit)
+        P_used = P_fit
         if rnd == 0 and config.projective_steps > 0:
             for _ in range(config.projective_steps):
                 t = _projective_depth_step(t, kp, S, radii, depth_m, K, obs, config)
     if not np.all(np.isfinite(t)) or np.linalg.norm(t) > config.max_shift:
         out.notes.append(f"depth alignment refused a shift of {np.linalg.norm(t):.2f} m: hand not aligned")
         return out
-    dist, idx = tree.query(P_fit - t)
+    sup = hand_support(S, radii, t, depth_m, K, config.support_tol_m)
+    matched, through = int(sup.matched[0]), int(sup.through[0])
+    if matched < config.min_matched:
+        out.notes.append(_weak_note(sup, len(S), "aligned"))
+        return out
+    dist, idx = tree.query(P_used - t)
     res = np.abs(dist - radii[idx])
     out.keypoints_3d = kp + t
     if obs.vertices is not None:
         out.vertices = obs.vertices + t
     out.translation_after = out.translation_before + t
     out.aligned = True
-    out.alignment = {"shift_m": float(np.linalg.norm(t)), "points": int(n_used),
+    out.alignment = {"shift_m": float(np.linalg.norm(t)), "points": len(P_used),
                      "median_residual_m": float(np.median(res)),
-                     "reproj_px": float(np.median(np.linalg.norm(_project(K, kp + t) - x_ref, axis=1)))}
+                     "reproj_px": float(np.median(np.linalg.norm(_project(K, kp + t) - x_ref, axis=1))),
+                     "matched": matched, "occluded": int(sup.occluded[0]), "through": through}
     return out
 
 

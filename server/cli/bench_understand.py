@@ -5,7 +5,11 @@ demo of ``--task`` with two objects, runs ``understand`` with the defaults (Medi
 the tiled search, classical masks from the first-frame boxes), and reports seconds and frames
 per second per stage, the mean mask IoU against the truth over every frame and object, the
 median 3D keypoint error of the hands found, and peak memory. ``--oracle-hands`` also runs the
-oracle hands (3 px, 10-25 cm depth bias) through depth alignment (``hand_kp_err_m_median_oracle``).
+oracle hands (3 px, 10-25 cm depth bias) through depth alignment (``hand_kp_err_m_median_oracle``,
+over the frames with >= 6 visible keypoints); ``--by-visibility`` adds the mostly hidden hands
+(3 to 5 visible) and the aligned error per number of visible keypoints (``hand_kp_err_oracle_by_visible``:
+``{"3-5": {"frames", "aligned", "median_m", "p90_m"}, "6-10": ..., "11-15": ..., "16-21": ...}``,
+the error over the aligned frames' keypoints; a hand the depth does not support is not aligned).
 Targets: 100 frames in <= 60 s; <= 4 GiB peak for 400 frames.
 
 JSON: ``{"frames", "seconds": {stage: s}, "fps": {stage: f}, "mask_iou_mean", "mask_iou":
@@ -22,6 +26,7 @@ import time
 from pathlib import Path
 
 TARGET_S = 60.0
+BINS = ((3, 5), (6, 10), (11, 15), (16, 21))  # visible keypoints (--by-visibility)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--synth-dir", type=Path, help="keep / reuse the rendered scene here")
     p.add_argument("--hands", default="mediapipe", choices=("mediapipe", "oracle", "none"))
     p.add_argument("--oracle-hands", action="store_true", help="also measure oracle hands + alignment")
+    p.add_argument("--by-visibility", action="store_true",
+                   help="with --oracle-hands: the aligned error binned by visible keypoints, from 3 visible")
     p.add_argument("--json", action="store_true", help="print only the JSON row")
 
 
@@ -49,7 +56,7 @@ def run_bench_understand(args) -> dict:
 
     from pipeline.demo_store import open_demo
     from pipeline.hands.align import align_hand
-    from pipeline.hands.oracle import OracleHands
+    from pipeline.hands.oracle import OracleConfig, OracleHands
     from pipeline.objects import Prompt, iou, mask_box
     from pipeline.synth.truth import load_truth
     from pipeline.understand import UnderstandConfig, understand
@@ -75,16 +82,37 @@ def run_bench_understand(args) -> dict:
             nvalid = int(v.sum())
             if nvalid:
                 err = float(np.median(np.linalg.norm(res.hands.keypoints_3d[v] - truth.demo["hand_kp_c"][v], axis=-1)))
-        oracle_err = None
-        if args.oracle_hands:
-            orc = OracleHands(truth)
+        oracle_err = by_visible = None
+        by_vis = getattr(args, "by_visibility", False)
+        if args.oracle_hands or by_vis:
+            min_visible = OracleConfig().min_visible
+            orc = OracleHands(truth, OracleConfig(min_visible=BINS[0][0] if by_vis else min_visible))
             errs = []
+            per_bin = {f"{lo}-{hi}": {"frames": 0, "aligned": 0, "err": []} for lo, hi in BINS}
             for i in range(F):
                 obs = orc.estimate_frame(i, demo.K)
-                if obs:
-                    a = align_hand(obs[0], demo.depth_m(i), demo.K)
-                    errs.append(np.linalg.norm(a.keypoints_3d - truth.demo["hand_kp_c"][i], axis=1))
+                if not obs:
+                    continue
+                a = align_hand(obs[0], demo.depth_m(i), demo.K)
+                e = np.linalg.norm(a.keypoints_3d - truth.demo["hand_kp_c"][i], axis=1)
+                nv = int(np.sum(truth.demo["hand_kp_visible"][i]))
+                if nv >= min_visible:
+                    errs.append(e)
+                for lo, hi in BINS:
+                    if lo <= nv <= hi:
+                        b = per_bin[f"{lo}-{hi}"]
+                        b["frames"] += 1
+                        if a.aligned:
+                            b["aligned"] += 1
+                            b["err"].append(e)
             oracle_err = float(np.median(np.concatenate(errs))) if errs else None
+            if by_vis:
+                def stat(errs_bin, q):
+                    return round(float(np.percentile(np.concatenate(errs_bin), q)), 4) if errs_bin else None
+
+                by_visible = {k: {"frames": b["frames"], "aligned": b["aligned"],
+                                  "median_m": stat(b["err"], 50), "p90_m": stat(b["err"], 90)}
+                              for k, b in per_bin.items()}
     seconds = {k: round(v, 3) for k, v in res.seconds.items()}
     seconds["total"] = round(total, 3)
     row = {"bench": "understand", "task": args.task, "frames": F, "seconds": seconds,
@@ -93,6 +121,7 @@ def run_bench_understand(args) -> dict:
            "mask_iou": {k: round(v, 4) for k, v in ious.items()},
            "hand_kp_err_m_median": None if np.isnan(err) else round(err, 4), "hand_frames_valid": nvalid,
            "hand_kp_err_m_median_oracle": None if oracle_err is None else round(oracle_err, 4),
+           **({"hand_kp_err_oracle_by_visible": by_visible} if by_visible is not None else {}),
            "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "render_s": round(render_s, 2), "target_s": TARGET_S * F / 100, "ok": total <= TARGET_S * F / 100}
     if not getattr(args, "json", False):
@@ -101,6 +130,10 @@ def run_bench_understand(args) -> dict:
         print(f"  mask IoU mean {row['mask_iou_mean']} {row['mask_iou']}; hands on {nvalid}/{F} frames, "
               f"kp error median {row['hand_kp_err_m_median']} m; oracle+align {row['hand_kp_err_m_median_oracle']} m; "
               f"peak RSS {row['peak_rss_mib']} MiB")
+        if by_visible is not None:
+            for k, b in by_visible.items():
+                print(f"  oracle+align, {k:>5} keypoints visible: {b['aligned']}/{b['frames']} frames aligned, "
+                      f"kp error median {b['median_m']} m, p90 {b['p90_m']} m")
     return row
 
 
