@@ -48,7 +48,7 @@ import numpy as np
 
 from .demo_store import Demo, encode_png, write_bytes_atomic, write_json_atomic, write_npz_atomic
 from .errors import HRT1Error, InputError
-from .hands.align import AlignConfig, align_hand, occluder_mask
+from .hands.align import AlignConfig, align_hand, occluder_mask, rejected
 from .hands.remote import DEFAULT_MAX_MISSES, DEFAULT_PREFIX, DEFAULT_TIMEOUT_S, HandsWorkerGone
 from .hands.temporal import HandTrackResult, TemporalConfig, build_track
 from .hands.types import HandObservation
@@ -346,10 +346,15 @@ def _align_frame(obs, depth, K, config, frame_id, i, messages) -> list[HandObser
     aligned = []
     for o in obs:
         a = align_hand(o, depth, K, config.align)
-        aligned.append(a)
         for note in a.notes:
             if not note.startswith("oracle"):
                 messages.append({"frame": i, "frame_id": frame_id, "stage": "hands", "message": note})
+        if rejected(a):  # the depth sees no hand there: a false detection is dropped, never a gripper pose
+            u, v = np.nanmean(np.asarray(a.keypoints_2d, np.float64), axis=0)
+            messages.append({"frame": i, "frame_id": frame_id, "stage": "hands",
+                             "message": f"{a.side or 'a'} hand at ({u:.0f}, {v:.0f}) px dropped: the depth sees no hand there"})
+            continue
+        aligned.append(a)
     return aligned
 
 

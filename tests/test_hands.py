@@ -315,3 +315,29 @@ def test_align_flags_a_hand_the_depth_does_not_see():
     assert "too weak" in a.notes[-1] and "not aligned" in a.notes[-1]
     assert np.array_equal(a.keypoints_3d, moved.keypoints_3d)
     assert np.array_equal(a.translation_after, a.translation_before)
+
+
+def test_a_hand_detected_on_a_texture_is_dropped_because_the_depth_sees_no_hand(tmp_path, mediapipe_hands):
+    """MediaPipe's tiled search finds a 19 x 13 px 'hand' in the table's printed texture of
+    bottle_on_shelf (seed 1, frame 40), far from the real hand: the depth has readings there but
+    matches the hand's surface at no depth along its ray, so it is no hand and never a gripper pose."""
+    from pipeline.demo_store import open_demo
+    from pipeline.hands.align import align_hand, rejected
+    from pipeline.synth import SynthConfig, generate
+    from pipeline.synth.truth import load_truth
+    from pipeline.understand import UnderstandConfig, _align_frame
+
+    generate("bottle_on_shelf", 1, tmp_path / "s", SynthConfig(frames=100, live_frames=1))
+    truth, demo = load_truth(tmp_path / "s"), open_demo(tmp_path / "s" / "demo", check="structure")
+    mediapipe_hands.reset()
+    found = mediapipe_hands.estimate(demo.rgb(40), demo.K)
+    true_uv = truth.demo["hand_kp_2d"][40]
+    far = [h for h in found if np.median(np.linalg.norm(np.asarray(h.keypoints_2d) - true_uv, axis=1)) > 100]
+    assert far, "the false detection this test is about is gone (MediaPipe changed?)"
+    for h in far:
+        assert rejected(align_hand(h, demo.depth_m(40), demo.K))
+    messages = []
+    kept = _align_frame(found, demo.depth_m(40), demo.K, UnderstandConfig(),
+                        demo.frame_ids[40], 40, messages)
+    assert all(np.median(np.linalg.norm(np.asarray(h.keypoints_2d) - true_uv, axis=1)) < 100 for h in kept)
+    assert any("dropped: the depth sees no hand there" in m["message"] for m in messages)

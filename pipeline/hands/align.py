@@ -51,6 +51,12 @@ the direction nearest-point distances measure worst), and two more rounds of mas
 solve so the mask follows the hand; a later round that the depth supports less than the one
 before (matched - ``through_weight`` x seen through) is not taken.
 
+Rejected: when the depth has readings under the hand but matches fewer than ``min_matched`` of
+its surface samples at every depth along its ray, nothing hand-shaped is there: the 2D detection
+is not a hand the depth can see (a hand-like texture, a picture of a hand). The hand comes back
+with ``alignment["rejected"]`` (see :func:`rejected`), and :func:`pipeline.understand.understand`
+drops it with a message: a false hand would become a wrong gripper pose.
+
 Too weak: when fewer than ``min_matched`` surface samples are seen at the aligned hand's depth
 (the hand hidden, or only holes), the hand is returned unchanged with ``aligned=False`` and a
 note (how many samples matched, were hidden, were seen through), as when depth is missing or
@@ -333,6 +339,11 @@ def _weak_note(sup: HandSupport, n: int, where: str) -> str:
             f"{int(sup.through[0])} seen through): hand not aligned")
 
 
+def rejected(obs: HandObservation) -> bool:
+    """Did depth alignment find that no hand is where ``obs`` says (module docstring)?"""
+    return bool((obs.alignment or {}).get("rejected", False))
+
+
 def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
                config: AlignConfig | None = None, keypoints_2d_ref: np.ndarray | None = None) -> HandObservation:
     """Solve Eq. 1 for ``obs`` and return a copy with keypoints / vertices translated by t*.
@@ -374,8 +385,11 @@ def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
     # t: the shift applied to the estimate
     t, matched = _ray_search(S, radii, kp.mean(axis=0), depth_m, K, config)
     if matched < config.min_matched:
-        out.notes.append(_weak_note(hand_support(S, radii, t, depth_m, K, config.support_tol_m), len(S),
-                                    "at any depth along its ray"))
+        sup = hand_support(S, radii, t, depth_m, K, config.support_tol_m)
+        out.notes.append(_weak_note(sup, len(S), "at any depth along its ray") + "; the depth sees no hand "
+                         "there: not a hand (a detection on a texture or a picture?)")
+        out.alignment = {"rejected": True, "matched": int(sup.matched[0]), "occluded": int(sup.occluded[0]),
+                         "through": int(sup.through[0]), "samples": len(S)}
         return out
     P_used = np.zeros((0, 3))
     for rnd in range(config.rounds):

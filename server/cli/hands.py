@@ -2,11 +2,12 @@
 
 Prints ``{"hands": [{"side", "score", "keypoints_2d" (21 x 2 px), "keypoints_3d" (21 x 3,
 camera frame, metres, after depth alignment), "translation_before", "translation_after",
-"aligned", "notes"}]}``, keypoints in MediaPipe / OpenPose order (wrist, thumb 1-4, index 5-8,
+"aligned", "notes"}], "dropped": [...]}``, keypoints in MediaPipe / OpenPose order (wrist, thumb 1-4, index 5-8,
 middle 9-12, ring 13-16, pinky 17-20). D is a uint16 millimetre depth PNG, FILE a 3x3 text
 matrix. Without --K only 2D keypoints are given (keypoints_3d null); without --depth the 3D
 placement is the estimator's own (not aligned). ``--hamer`` reads a HaMeR output file instead
-of running the detector.
+of running the detector. A hand the depth sees nowhere along its ray (a detection on a
+texture) is moved to ``dropped``, its last note saying why.
 
 ``hrt1 hands --serve [--listen tcp/0.0.0.0:7461]`` serves an estimator as a zenoh hands worker
 (pipeline/hands/remote.py) until Ctrl-C, for ``hrt1 understand DEMO --hands remote --connect
@@ -90,7 +91,7 @@ def run(args) -> int:
 
     from pipeline.demo_store import read_depth_mm, read_intrinsics, read_rgb
     from pipeline.errors import InputError
-    from pipeline.hands.align import align_hand
+    from pipeline.hands.align import align_hand, rejected
 
     rgb = read_rgb(args.image)
     K = read_intrinsics(args.K) if args.K else None
@@ -115,16 +116,18 @@ def run(args) -> int:
         if args.no_tiles:
             cfg = dataclasses.replace(cfg, tiled=False)
         hands = MediaPipeHands(cfg).estimate(rgb, K)
-    out = []
+    out, dropped = [], []
     for h in hands:
         if K is not None and h.keypoints_3d is not None:
             h = align_hand(h, depth, K)
-        out.append(h.to_json())
+        (dropped if rejected(h) else out).append(h.to_json())  # the depth sees no hand there
     if args.json:
-        print(json.dumps({"hands": out}))
+        print(json.dumps({"hands": out, "dropped": dropped}))
     else:
         if not out:
             print("no hand found")
+        for h in dropped:
+            print(f"dropped a {h['side'] or '?'} hand (score {h['score']:.2f}): {h['notes'][-1]}")
         for h in out:
             t = h["translation_after"]
             where = f" at {np.round(t, 3).tolist()} m" if t is not None else ""
