@@ -612,10 +612,13 @@ class ClassicalSegmenter:
 
 
 def _model_colours(model: RigidModel, max_samples: int = 300) -> np.ndarray:
-    ml = model.lab
-    if len(ml) > max_samples:
-        ml = ml[np.random.default_rng(0).choice(len(ml), max_samples, replace=False)]
-    return ml
+    """Up to ``max_samples`` of the model's Lab colours (drawn once: they do not change)."""
+    if model.lab_sample is None:
+        ml = model.lab
+        if len(ml) > max_samples:
+            ml = ml[np.random.default_rng(0).choice(len(ml), max_samples, replace=False)]
+        model.lab_sample = ml
+    return model.lab_sample
 
 
 def _occluder_coloured(rgb: np.ndarray, model: RigidModel, near: np.ndarray, c: ClassicalConfig,

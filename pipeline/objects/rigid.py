@@ -38,6 +38,7 @@ class RigidModel:
     ref_z: float
     T_prev: np.ndarray | None = None  # the pose one frame before
     lab: np.ndarray | None = None  # (N, 3) float32 CIE Lab colour of each point where it was seen
+    lab_sample: np.ndarray | None = None  # a few hundred of ``lab``, for colour tests (classical._model_colours)
     occluder_lab: np.ndarray | None = None  # (S, 3) Lab samples of what was seen in front of the model lately
     last_mask: tuple | None = None  # (T, rendered visible mask, final mask) [full frame] of the last segmentation
     front: np.ndarray | None = None  # (H, W) bool: the pixels seen in front of the model in the last frame

@@ -158,26 +158,12 @@ def run(args) -> int:
 
 
 def serve(args) -> int:
-    import threading
-
     from pipeline.align import AlignConfig, FeatureEstimator
     from pipeline.align.worker import DEFAULT_KEY, EstimatorWorker
-    from robot_bridge.session import ZenohConfig, open_session
 
-    cfg = ZenohConfig.from_env(listen=[args.listen] if args.listen else [],
-                               connect=[args.connect] if args.connect else [])
-    if not cfg.listen and not cfg.connect:
-        cfg = ZenohConfig(listen=(DEFAULT_WORKER_ENDPOINT,))
-    session = open_session(cfg)
+    from ._worker_loop import serve_until_stopped
+
     key = args.key or DEFAULT_KEY
-    worker = EstimatorWorker(session, FeatureEstimator(AlignConfig()), key)
-    print(f"hrt1 align: worker serving {key} (listen {list(cfg.listen)}, connect {list(cfg.connect)}); "
-          "Ctrl-C stops it", flush=True)
-    try:
-        threading.Event().wait()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        worker.close()
-        session.close()
-    return 0
+    return serve_until_stopped(lambda session: (EstimatorWorker(session, FeatureEstimator(AlignConfig()), key), key),
+                               [args.listen] if args.listen else [], [args.connect] if args.connect else [],
+                               DEFAULT_WORKER_ENDPOINT, "hrt1 align: worker")

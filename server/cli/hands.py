@@ -44,12 +44,10 @@ def register(subparsers) -> None:
 
 
 def serve(args) -> int:
-    import signal
-    import threading
-
     from pipeline.errors import InputError
     from pipeline.hands.remote import DEFAULT_ENDPOINT, DEFAULT_PREFIX, HandsWorker
-    from robot_bridge.session import ZenohConfig, open_session
+
+    from ._worker_loop import serve_until_stopped
 
     if args.backend == "oracle":
         from pipeline.hands.oracle import OracleHands
@@ -62,23 +60,13 @@ def serve(args) -> int:
         from pipeline.hands.mediapipe_backend import MediaPipeHands
 
         estimator = MediaPipeHands()
-    cfg = ZenohConfig.from_env(listen=args.listen, connect=args.connect)
-    if not cfg.listen and not cfg.connect:
-        cfg = ZenohConfig(listen=(DEFAULT_ENDPOINT,))
-    session = open_session(cfg)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    worker = HandsWorker(estimator, session, args.hands_prefix or DEFAULT_PREFIX, args.backend)
-    print(f"hrt1 hands: {args.backend} worker serving {worker.key} (listen {list(cfg.listen)}, connect "
-          f"{list(cfg.connect)}); Ctrl-C stops it", flush=True)
-    try:
-        stop.wait()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        worker.close()
-        session.close()
-    return 0
+
+    def make_worker(session):
+        worker = HandsWorker(estimator, session, args.hands_prefix or DEFAULT_PREFIX, args.backend)
+        return worker, worker.key
+
+    return serve_until_stopped(make_worker, args.listen or [], args.connect or [], DEFAULT_ENDPOINT,
+                               f"hrt1 hands: {args.backend} worker")
 
 
 def run(args) -> int:
