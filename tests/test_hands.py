@@ -341,3 +341,40 @@ def test_a_hand_detected_on_a_texture_is_dropped_because_the_depth_sees_no_hand(
                         demo.frame_ids[40], 40, messages)
     assert all(np.median(np.linalg.norm(np.asarray(h.keypoints_2d) - true_uv, axis=1)) < 100 for h in kept)
     assert any("dropped: the depth sees no hand there" in m["message"] for m in messages)
+
+
+def test_a_hand_detected_on_a_flat_printed_surface_is_dropped(mediapipe_hands):
+    """box_on_plate seed 0, 400 frames, frames 280-283: MediaPipe follows a 'hand' in the box's
+    printed lettering just above the real hand. Its depth does match a hand lying flat on the
+    box's face (alignment places it there, 46-75 surface samples matched), but what the depth
+    shows of it is one plane that goes on around it: a texture, not a hand, and dropped."""
+    import cv2
+
+    from pipeline.hands.align import rejected
+    from pipeline.synth import SynthConfig
+    from pipeline.synth.generate import SceneRenderer, plan_scene
+    from pipeline.understand import UnderstandConfig, _align_frame
+
+    plan = plan_scene("box_on_plate", 0, SynthConfig(frames=400, live_frames=1))
+    renderer = SceneRenderer(plan)
+    mediapipe_hands.reset()
+    far, messages = [], []
+    for i in range(280, 284):
+        fr = renderer.demo_frame(i)
+        # the frame as the demo store keeps it (JPEG, quality 95: the detection depends on it)
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        rgb = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        depth = fr.depth_mm.astype(np.float32) / 1000.0
+        found = mediapipe_hands.estimate(rgb, plan.K, search=True)
+        # the real hand is below y = 140 px in these frames, the lettering above it
+        for h in found:
+            if np.nanmean(np.asarray(h.keypoints_2d)[:, 1]) < 135:
+                far.append(h)
+                a = align_hand(h, depth, plan.K)
+                assert rejected(a) and a.alignment["flat"], a.alignment
+                assert a.alignment["flat_on"] >= 0.9 and a.alignment["flat_ring_on"] >= 0.5
+                assert "one flat surface" in a.notes[-1]
+        kept = _align_frame(found, depth, plan.K, UnderstandConfig(), f"{i:06d}", i, messages)
+        assert all(np.nanmean(np.asarray(h.keypoints_2d)[:, 1]) >= 135 for h in kept)
+    assert far, "the false detection this test is about is gone (MediaPipe or the renderer changed?)"
+    assert sum("dropped: the depth sees no hand there" in m["message"] for m in messages) == len(far)

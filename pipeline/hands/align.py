@@ -55,7 +55,10 @@ Rejected: when the depth has readings under the hand but matches fewer than ``mi
 its surface samples at every depth along its ray, nothing hand-shaped is there: the 2D detection
 is not a hand the depth can see (a hand-like texture, a picture of a hand). The hand comes back
 with ``alignment["rejected"]`` (see :func:`rejected`), and :func:`pipeline.understand.understand`
-drops it with a message: a false hand would become a wrong gripper pose.
+drops it with a message: a false hand would become a wrong gripper pose. Also rejected: an
+aligned hand whose depth is one flat surface that goes on around it (``flat_check``, see
+:mod:`pipeline.hands.flat_surface`): a texture on a box's face, which a hand lying flat on the
+face would match as well.
 
 Too weak: when fewer than ``min_matched`` surface samples are seen at the aligned hand's depth
 (the hand hidden, or only holes), the hand is returned unchanged with ``aligned=False`` and a
@@ -80,6 +83,8 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from .depth_points import masked_points
+from .flat_surface import flat_surface
 from .types import BONES, HandObservation
 
 log = logging.getLogger(__name__)
@@ -114,6 +119,12 @@ class AlignConfig:
     search_size_mix: tuple[float, ...] = (0.0, 0.5, 1.0)  # start: 0 keeps the estimate's size, 1 its image
     occluder_tol_m: float = 0.01  # [m] a point this much nearer than the hand's surface: an occluder
     min_matched: int = 8  # fewer surface samples matched by the depth at t*: too weak, not aligned
+    # a hand that is only a picture on a flat surface (see pipeline.hands.flat_surface)
+    flat_check: bool = True
+    flat_tol_m: float = 0.008  # [m] plane inlier distance
+    flat_ring: float = 0.3  # ring width around the hand, x its size in pixels
+    flat_min_on: float = 0.9  # of what is seen of the hand on one plane ...
+    flat_min_ring_on: float = 0.5  # ... and of the ring around it on that plane: not a hand
 
 
 def hand_surface(obs: HandObservation, config: AlignConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -184,15 +195,7 @@ def hand_mask(obs: HandObservation, K: np.ndarray, shape: tuple[int, int], t: np
 
 def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) [m] of the valid depth pixels under ``mask``."""
-    return _backproject_px(depth_m, K, mask)[0]
-
-
-def _backproject_px(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`backproject`, and the rows and columns of the points' pixels."""
-    v, u = np.nonzero(mask & (depth_m > 0))
-    z = depth_m[v, u].astype(np.float64)
-    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1), v, u
+    return masked_points(depth_m, K, mask)[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -394,7 +397,7 @@ def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
     P_used = np.zeros((0, 3))
     for rnd in range(config.rounds):
         mask = hand_mask(obs, K, depth_m.shape, t, config)
-        P, pv, pu = _backproject_px(depth_m, K, mask)
+        P, pv, pu = masked_points(depth_m, K, mask)
         if len(P) < config.min_points:
             if rnd == 0:
                 out.notes.append(f"only {len(P)} depth points under the hand (holes?): hand not aligned")
@@ -444,6 +447,20 @@ def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
     if matched < config.min_matched:
         out.notes.append(_weak_note(sup, len(S), "aligned"))
         return out
+    flat_stats = {}
+    if config.flat_check:
+        R = render_front_depth(S + t, radii, K, depth_m.shape)
+        flat = flat_surface(np.asarray(obs.keypoints_2d, np.float64), R, depth_m, K, config.support_tol_m,
+                            config.flat_tol_m, config.flat_ring, config.flat_min_on, config.flat_min_ring_on)
+        if flat.flat:
+            out.notes.append(f"the depth shows one flat surface where the hand would be ({flat.on:.0%} of what is "
+                             f"seen of it on one plane, which goes on over {flat.ring_on:.0%} of the ring around "
+                             "it): not a hand (a detection on a texture or a picture?)")
+            out.alignment = {"rejected": True, "flat": True, "flat_on": flat.on, "flat_ring_on": flat.ring_on,
+                             "matched": matched, "occluded": int(sup.occluded[0]), "through": through,
+                             "samples": len(S)}
+            return out
+        flat_stats = {"flat_on": flat.on, "flat_ring_on": flat.ring_on}
     dist, idx = tree.query(P_used - t)
     res = np.abs(dist - radii[idx])
     out.keypoints_3d = kp + t
@@ -454,7 +471,7 @@ def align_hand(obs: HandObservation, depth_m: np.ndarray | None, K: np.ndarray,
     out.alignment = {"shift_m": float(np.linalg.norm(t)), "points": len(P_used),
                      "median_residual_m": float(np.median(res)),
                      "reproj_px": float(np.median(np.linalg.norm(_project(K, kp + t) - x_ref, axis=1))),
-                     "matched": matched, "occluded": int(sup.occluded[0]), "through": through}
+                     "matched": matched, "occluded": int(sup.occluded[0]), "through": through, **flat_stats}
     return out
 
 
