@@ -459,6 +459,10 @@ def write_results(demo: Demo, result: UnderstandResult, config: UnderstandConfig
                 arrays["faces"] = np.asarray(h.faces, dtype=np.int64)
         write_npz_atomic(out / HANDS_FILE, **arrays)
         result.written["hands"] = str(out / HANDS_FILE)
+    elif "hands" in result.errors and (out / HANDS_FILE).is_file():
+        # kept (nothing stored is lost), but a later transfer must not take it for this run's
+        when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime((out / HANDS_FILE).stat().st_mtime))
+        result.errors["hands"] += f"; {out / HANDS_FILE} is an earlier run's hands (written {when}), kept"
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     for t in result.objects:
         d = demo.mask_dir(t.name)

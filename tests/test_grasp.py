@@ -229,6 +229,28 @@ def test_no_hand_and_too_open_are_marked_not_posed(scenes):
     assert not b.ok[[2, 5, 7]].any()
 
 
+def test_a_hand_the_depth_did_not_place_gives_no_gripper_pose(scenes, tmp_path):
+    """understand's hands.npz says per frame whether the depth placed the hand (Eq. 1); a hand
+    placed by the RGB estimate alone is 10-25 cm off in depth and must not become a gripper pose."""
+    from pipeline.errors import DemoFormatError
+    from pipeline.grasp import load_hands_npz
+
+    kp = scenes[0][0][:6].copy()
+    aligned = np.array([True, True, False, True, False, True])
+    np.savez(tmp_path / "hands.npz", keypoints_3d=kp, side=np.full(6, "right"), valid=np.ones(6, bool),
+             aligned=aligned)
+    hands = load_hands_npz(tmp_path / "hands.npz")
+    assert np.array_equal(hands.aligned, aligned)
+    for r in (transfer(hands), transfer_baseline(hands)):
+        assert list(r.status[[2, 4]]) == [FrameStatus.NOT_ALIGNED.value] * 2
+        assert "not depth-aligned" in r.reason[2] and np.all(np.isnan(r.T_ce[[2, 4]]))
+        assert r.ok[aligned].all() and not r.ok[~aligned].any()
+    assert transfer(hands, TransferConfig(use_unaligned=True)).ok.all()
+    np.savez(tmp_path / "bad.npz", keypoints_3d=kp, aligned=np.ones(4, bool))
+    with pytest.raises(DemoFormatError, match="aligned: expected"):
+        load_hands_npz(tmp_path / "bad.npz")
+
+
 def test_events_from_aperture_and_meta(scenes):
     for kp, _, p in scenes:
         hm = hand_map(kp, "right")

@@ -211,6 +211,16 @@ def test_understand_remote_without_worker_fails_fast_and_writes_the_masks(scene,
         assert summary["objects"][name]["backend"] == "classical"
         assert sum(demo.mask(name, i) is not None for i in range(demo.num_frames)) == demo.num_frames
     assert time.monotonic() - t0 < 60
+    # an earlier run's hands.npz is kept, and the error says it is not this run's
+    old = root / "demo" / "out" / "hands.npz"
+    np.savez(old, keypoints_3d=np.zeros((demo.num_frames, 21, 3)))
+    before = old.read_bytes()
+    assert main(["understand", str(root / "demo"), "--hands", "remote", "--connect", ep, "--hands-timeout", "0.5",
+                 "--objects", "none", "--json"]) == 1
+    assert old.read_bytes() == before
+    summary = json.loads((root / "demo" / "out" / "understand.json").read_text())
+    assert "is an earlier run's hands" in summary["errors"]["hands"] and "kept" in summary["errors"]["hands"]
+    assert "earlier run's hands" in capsys.readouterr().err
 
 
 def test_understand_remote_keeps_frames_when_the_worker_errs_or_is_lost(scene, local_oracle, link, tmp_path):

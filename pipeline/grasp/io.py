@@ -26,7 +26,8 @@ TRANSFER_STAGE = "transfer"
 class HandTrack:
     """``keypoints`` (F, 21, 3) [m] camera frame, NaN rows where no hand; ``side`` (F,) 'right'
     / 'left' / ''; ``valid`` (F,) bool; ``vertices`` (F, V, 3) and ``faces`` (T, 3) optional;
-    ``source`` where it came from."""
+    ``source`` where it came from; ``aligned`` (F,) bool, optional: whether each frame's hand was
+    placed by the depth (Eq. 1) rather than by the RGB estimate alone (None: not recorded)."""
 
     keypoints: np.ndarray
     side: np.ndarray
@@ -34,6 +35,7 @@ class HandTrack:
     vertices: np.ndarray | None = None
     faces: np.ndarray | None = None
     source: str = ""
+    aligned: np.ndarray | None = None
 
     def __post_init__(self):
         kp = np.asarray(self.keypoints, dtype=np.float64)
@@ -49,6 +51,11 @@ class HandTrack:
         object.__setattr__(self, "keypoints", kp)
         object.__setattr__(self, "side", side)
         object.__setattr__(self, "valid", valid)
+        if self.aligned is not None:
+            aligned = np.asarray(self.aligned, dtype=bool)
+            if aligned.shape != (F,):
+                raise InputError(f"HandTrack: aligned {aligned.shape} must be ({F},)")
+            object.__setattr__(self, "aligned", aligned)
         if self.vertices is not None:
             v = np.asarray(self.vertices, dtype=np.float64)
             if v.ndim != 3 or v.shape[0] != F or v.shape[2] != 3:
@@ -68,7 +75,8 @@ class HandTrack:
 
 
 def load_hands_npz(path: str | Path) -> HandTrack:
-    """``hands.npz`` of ``hrt1 understand`` (keys: keypoints_3d, side, valid, optional vertices, faces)."""
+    """``hands.npz`` of ``hrt1 understand`` (keys: keypoints_3d, side, valid, optional aligned,
+    vertices, faces)."""
     path = Path(path)
     if not path.is_file():
         raise DemoFormatError(path, "missing: run 'hrt1 understand' on the demo first "
@@ -87,7 +95,10 @@ def load_hands_npz(path: str | Path) -> HandTrack:
     valid = np.asarray(data.get("valid", np.all(np.isfinite(kp), axis=(1, 2))), dtype=bool)
     side = np.asarray(data.get("side", np.full(F, "")), dtype=str)
     verts = data.get("vertices")
-    return HandTrack(kp, side, valid, verts, data.get("faces"), str(path))
+    aligned = data.get("aligned")
+    if aligned is not None and np.shape(aligned) != (F,):
+        raise DemoFormatError(path, f"aligned: expected ({F},), got {np.shape(aligned)}")
+    return HandTrack(kp, side, valid, verts, data.get("faces"), str(path), aligned)
 
 
 def hands_from_truth(truth_dir: str | Path) -> HandTrack:

@@ -34,6 +34,7 @@ class FrameStatus(str, enum.Enum):
     DEGENERATE = "degenerate"
     FEW_CORRESPONDENCES = "few_correspondences"
     HIGH_RESIDUAL = "high_residual"
+    NOT_ALIGNED = "not_aligned"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +43,9 @@ class TransferConfig:
     correspondence: CorrespondenceConfig = dataclasses.field(default_factory=CorrespondenceConfig)
     optimize: OptimizeConfig = dataclasses.field(default_factory=OptimizeConfig)
     events: EventConfig = dataclasses.field(default_factory=EventConfig)
+    # a hand the depth did not place (its depth from the RGB estimate alone: often 10-25 cm off)
+    # gives no gripper pose unless this is set
+    use_unaligned: bool = False
     max_aperture: float = float(GRIPPER_MAX_OPENING) + 0.02  # [m] a wider hand is "too open"
     max_residual: float = 0.02  # [m] mean distance of corresponding points above this: marked
     use_mesh: bool = True  # use the hand mesh where the track has one
@@ -137,6 +141,18 @@ def _gather_pairs(hm: HandMap, corr_idx: np.ndarray, gripper: GripperSurface,
     return np.einsum("fgi,fij->fgj", p - c[:, None], R), valid, weight, off
 
 
+def _drop_unaligned(hands: HandTrack, present: np.ndarray, status: np.ndarray, reason: np.ndarray,
+                    config: TransferConfig) -> np.ndarray:
+    """``present`` without the frames whose hand the depth did not place (status NOT_ALIGNED)."""
+    if hands.aligned is None or config.use_unaligned:
+        return present
+    off = present & ~hands.aligned
+    status[off] = FrameStatus.NOT_ALIGNED.value
+    reason[off] = ("hand not depth-aligned (its depth is the RGB estimate's alone, often 10-25 cm off): "
+                   "no gripper pose from it")
+    return present & ~off
+
+
 def transfer(hands: HandTrack, config: TransferConfig = TransferConfig(),
              meta_grasp: int | None = None, meta_release: int | None = None,
              gripper: GripperSurface | None = None) -> TransferResult:
@@ -149,6 +165,7 @@ def transfer(hands: HandTrack, config: TransferConfig = TransferConfig(),
     present = hands.valid & np.all(np.isfinite(hands.keypoints), axis=(1, 2))
     status[~present] = FrameStatus.NO_HAND.value
     reason[~present] = "no hand in this frame"
+    present = _drop_unaligned(hands, present, status, reason, config)
     kp = np.where(present[:, None, None], hands.keypoints, np.nan)
     verts = hands.vertices if (config.use_mesh and hands.vertices is not None) else None
     if verts is not None:
@@ -209,13 +226,14 @@ def transfer_baseline(hands: HandTrack, config: TransferConfig = TransferConfig(
     t0 = time.perf_counter()
     F = hands.num_frames
     present = hands.valid & np.all(np.isfinite(hands.keypoints), axis=(1, 2))
+    status = np.where(present, FrameStatus.OK.value, FrameStatus.NO_HAND.value).astype(object)
+    reason = np.where(present, "", "no hand in this frame").astype(object)
+    present = _drop_unaligned(hands, present, status, reason, config)
     kp = np.where(present[:, None, None], hands.keypoints, np.nan)
     T_ce, width = baseline_poses(kp)
     from .baseline import TIP_SKIN
 
     aperture = np.linalg.norm(kp[:, 8] - kp[:, 4], axis=-1) - 2.0 * TIP_SKIN
-    status = np.where(present, FrameStatus.OK.value, FrameStatus.NO_HAND.value).astype(object)
-    reason = np.where(present, "", "no hand in this frame").astype(object)
     too_open = present & (aperture > config.max_aperture)
     status[too_open] = FrameStatus.TOO_OPEN.value
     reason[too_open] = "hand too open to grasp"
