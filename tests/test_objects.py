@@ -176,3 +176,52 @@ def test_default_masks_follow_a_toy_carried_under_the_hand_into_a_bin(toy_in_bin
     assert ious.mean() >= 0.72, ious.round(2)
     assert ious[hidden].mean() >= 0.35 and ious[hidden].min() >= 0.1, ious[hidden].round(2)
     assert ious[-5:].min() >= 0.85, ious[-5:].round(2)
+
+
+@pytest.fixture(scope="module")
+def wipe_plate(tmp_path_factory):
+    return _scene(tmp_path_factory, "wipe_plate", 1, 100)
+
+
+def test_default_masks_follow_a_towel_wiped_back_and_forth_under_the_hand(wipe_plate):
+    """A flat towel, half under the wiping hand, moved 20-35 mm (about 25 px) back and forth
+    between frames. Its depth agrees just as well with the flat plate beside it, so the pose is
+    chosen by what is seen at the model's depth *in the model's colour*, and the optical flow
+    must follow a 25 px motion (DIS 'fast' loses it: the towel was lost for 20-40 frames)."""
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(wipe_plate), open_demo(wipe_plate / "demo")
+    towel = truth.object_names[0]
+    prompt = Prompt(box=mask_box(truth.mask("demo", 0, towel)))
+    (track,) = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
+                                          [(towel, prompt)], demo.K)
+    ious = np.array([iou(m, truth.mask("demo", i, towel)) for i, m in enumerate(track.masks)])
+    hidden = truth.demo["occlusion"][:, 0] >= 0.4
+    assert hidden.sum() >= 40
+    assert ious.mean() >= 0.85, ious.round(2)
+    assert ious[hidden].min() >= 0.5, ious[hidden].round(2)
+
+
+def test_pose_support_needs_the_model_colour_where_only_colour_tells(toy_in_bin):
+    """A model slid onto another surface at the same depth is 'matched' by depth alone; with the
+    frame's colours those points are counted as unlike instead."""
+    import dataclasses
+
+    from pipeline.demo_store import open_demo
+    from pipeline.objects.rigid import PointMap, build_model, pose_support, to_lab
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(toy_in_bin), open_demo(toy_in_bin / "demo")
+    bin_name = truth.object_names[1]
+    pm = PointMap(demo.depth_m(0), demo.K)
+    model = build_model(truth.mask("demo", 0, bin_name), pm, demo.rgb(0))
+    lab = to_lab(demo.rgb(0))
+    at = pose_support(model, np.eye(4), pm, None, lab=lab)
+    assert at.unlike <= 0.05 * at.visible and at.matched >= 0.85 * at.visible
+    # the model's colours scrambled: the same depth, none of its colour
+    shuffled = dataclasses.replace(model, lab=model.lab[:, ::-1] * [1, -1, -1] + [0, 60, 60])
+    off = pose_support(shuffled, np.eye(4), pm, None, lab=lab)
+    depth_only = pose_support(shuffled, np.eye(4), pm, None)
+    assert depth_only.matched >= 0.85 * depth_only.visible
+    assert off.unlike >= 0.8 * depth_only.matched and off.matched <= 0.2 * depth_only.matched

@@ -87,6 +87,7 @@ class ClassicalConfig:
     area_jump: float = 2.5  # a new mask more than this x (or less than 1/this) the last is refused
     min_area_px: int = 30
     flow: bool = True
+    flow_preset: str = "medium"  # OpenCV DIS preset: 'fast' misses motions over ~15 px (a towel wiped back and forth)
     radius_margin: float = 1.2  # object pixels lie within this x the first mask's 3D radius of its centre
     radius_pad_m: float = 0.01  # [m] ... plus this
     geometric_union: bool = False  # add above-support pixels near the object that GrabCut dropped
@@ -107,6 +108,7 @@ class ClassicalConfig:
     rigid_lost_through: float = 0.2  # ... lost: the camera sees through more than this share of the visible model
     rigid_occluder_colour: bool = True  # pose: pixels coloured like what was in front of the model are left out
     rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (edges, unseen faces)
+    rigid_support_colour: float = 15.0  # pose choice: a point seen at its depth counts only within this colour (0: depth alone)
 
 
 @dataclasses.dataclass
@@ -316,7 +318,11 @@ class ClassicalSegmenter:
         or None. Never raises for one bad frame: its problem goes into the track's messages.
         """
         c = self.config
-        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST) if c.flow else None
+        presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                   "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+        if c.flow and c.flow_preset not in presets:
+            raise InputError(f"flow_preset must be one of {sorted(presets)}, got {c.flow_preset!r}")
+        dis = cv2.DISOpticalFlow_create(presets[c.flow_preset]) if c.flow else None
         names = [n for n, _ in prompts]
         tracks = {n: ObjectTrack(n, [], np.zeros(0), [], backend=self.name) for n in names}
         scores: dict[str, list[float]] = {n: [] for n in names}
@@ -472,10 +478,12 @@ class ClassicalSegmenter:
                 D, _ = flow_motion(flow, model.front, pm_prev, pm, None)
                 if D is not None:
                     starts.append(D @ model.T)
+        lab_frame = to_lab(rgb) if c.rigid_support_colour > 0 else None
+
         def judged(T, frac, rms, T0):
             if not np.isfinite(rms):
                 return T, frac, rms, T0, -np.inf, 0, 0
-            sup = pose_support(model, T, pm, ex_pose)
+            sup = pose_support(model, T, pm, ex_pose, lab=lab_frame, colour_max=c.rigid_support_colour)
             return T, frac, rms, T0, sup.score(c.rigid_through_weight), sup.visible, sup.through
 
         # mostly hidden (what covered it last frame was at least half its mask): the rotation is held
@@ -489,7 +497,10 @@ class ClassicalSegmenter:
             cand = judged(*icp(model, T0, pm, ex_pose, rotate=free,
                                front_huber_m=c.rigid_hidden_front_huber_m if hidden else None), T0)
             margin = 0.02 * max(cand[5], 1)  # of the visible model: within it, the smaller rms
-            if best is None or cand[4] > best[4] + margin or (cand[4] >= best[4] - margin and cand[2] < best[2]):
+            tie = cand[4] >= best[4] - margin and cand[2] < best[2] if best is not None else True
+            if hidden and free and best is not None:
+                tie = False  # a turn of a mostly hidden object is taken only where the depth clearly says so
+            if best is None or cand[4] > best[4] + margin or tie:
                 best = cand
         lost = best[1] < c.rigid_search_below * model.frac_ref or not np.isfinite(best[2])
         if c.rigid_search_px > 0 and lost:

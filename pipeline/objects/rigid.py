@@ -262,12 +262,16 @@ class PoseSupport:
     the camera inside the image: ``matched`` seen at the model's depth (within ``tol``),
     ``occluded`` behind something nearer (a hand in front: consistent with the pose, no evidence
     for it), ``through`` in front of what the sensor sees (the camera sees through the model
-    there: evidence against the pose); pixels without depth or excluded count for nothing."""
+    there: evidence against the pose); pixels without depth or excluded count for nothing.
+    With colours, ``matched`` also needs the pixel's colour to be the point's (``unlike``: seen at
+    the model's depth in another colour: a flat towel slid onto the table it lies on, whose depth
+    alone agrees as well)."""
 
     visible: int
     matched: int
     occluded: int
     through: int
+    unlike: int = 0
 
     def score(self, through_weight: float = 3.0) -> float:
         """matched - w·through: a pose sunk into a surface, or slid off the object, sees through
@@ -276,8 +280,12 @@ class PoseSupport:
 
 
 def pose_support(model: RigidModel, T: np.ndarray, pm: PointMap, exclude: np.ndarray | None,
-                 tol_m: float = 0.015, max_points: int = 1500, seed: int = 0) -> PoseSupport:
-    """:class:`PoseSupport` of pose ``T`` (the same point sample as :func:`icp`'s)."""
+                 tol_m: float = 0.015, max_points: int = 1500, seed: int = 0, lab: np.ndarray | None = None,
+                 colour_max: float = 15.0, win: int = 1, w_L: float = 1.0 / 3.0) -> PoseSupport:
+    """:class:`PoseSupport` of pose ``T`` (the same point sample as :func:`icp`'s). With the
+    frame's Lab image ``lab`` and the model's colours, a point is matched only where a pixel
+    within ``win`` of it is within ``colour_max`` of its colour (the metric of
+    :func:`colour_distance`)."""
     H, W = pm.shape
     N = len(model.X)
     sel = np.random.default_rng(seed).choice(N, max_points, replace=False) if N > max_points else np.arange(N)
@@ -291,8 +299,23 @@ def pose_support(model: RigidModel, T: np.ndarray, pm: PointMap, exclude: np.nda
     if exclude is not None:
         ok &= ~exclude[vi, ui]
     zs = pm.z[vi, ui]
-    return PoseSupport(int(vis.sum()), int((ok & (np.abs(zs - z) <= tol_m)).sum()),
-                       int((ok & (zs < z - tol_m)).sum()), int((ok & (zs > z + tol_m)).sum()))
+    matched = ok & (np.abs(zs - z) <= tol_m)
+    unlike = 0
+    if lab is not None and model.lab is not None and matched.any():
+        wv = np.array([w_L, 1.0, 1.0], np.float32)
+        k = np.nonzero(matched)[0]
+        own = model.lab[sel][vis][k] * wv
+        best = np.full(len(k), np.inf, np.float32)
+        for dy in range(-win, win + 1):
+            yy = np.clip(vi[k] + dy, 0, H - 1)
+            for dx in range(-win, win + 1):
+                xx = np.clip(ui[k] + dx, 0, W - 1)
+                best = np.minimum(best, ((lab[yy, xx] * wv - own) ** 2).sum(axis=1))
+        off = best > colour_max ** 2
+        unlike = int(off.sum())
+        matched[k[off]] = False
+    return PoseSupport(int(vis.sum()), int(matched.sum()), int((ok & (zs < z - tol_m)).sum()),
+                       int((ok & (zs > z + tol_m)).sum()), unlike)
 
 
 def render(model: RigidModel, K: np.ndarray, roi, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
