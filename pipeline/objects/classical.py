@@ -108,6 +108,7 @@ class ClassicalConfig:
     rigid_lost_through: float = 0.2  # ... lost: the camera sees through more than this share of the visible model
     rigid_occluder_colour: bool = True  # pose: pixels coloured like what was in front of the model are left out
     rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (edges, unseen faces)
+    rigid_found_score: float = 0.5  # a found pose is also taken when its score is this x its visible points
     rigid_support_colour: float = 15.0  # pose choice: a point seen at its depth counts only within this colour (0: depth alone)
 
 
@@ -507,8 +508,9 @@ class ClassicalSegmenter:
             T_s = search_shift(model, best[0], pm, rgb, c.rigid_search_px)  # look around by colour
             if T_s is not None:
                 cand = judged(*icp(model, T_s, pm, ex_pose), T_s)
-                if (cand[1] > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref) and cand[4] > best[4]
-                        and cand[6] <= 0.05 * cand[5] and _moved_by(best[0], cand[0], model) <= c.rigid_search_max_m):
+                seen = cand[1] > max(best[1] + 0.05, c.rigid_search_below * model.frac_ref) or _well_seen(cand, c)
+                if (seen and cand[4] > best[4] and cand[6] <= 0.05 * cand[5]
+                        and _moved_by(best[0], cand[0], model) <= c.rigid_search_max_m):
                     best = cand  # found again (not sunk into another surface, nor flown off)
         if c.rigid_relocate and best[5] > 0 and (best[6] > c.rigid_lost_through * best[5] or lost):
             # the camera sees through much of the model: lost (it was carried off under a hand);
@@ -517,7 +519,8 @@ class ClassicalSegmenter:
             if T_s is not None:
                 cand = judged(*icp(model, T_s, pm, ex_pose), T_s)
                 if (cand[4] > best[4] + 0.05 * max(cand[5], 1) and cand[6] <= 0.05 * cand[5]
-                        and cand[1] >= c.rigid_search_below * model.frac_ref):  # seen as it usually is
+                        and (cand[1] >= c.rigid_search_below * model.frac_ref or _well_seen(cand, c))):
+                    # seen as it usually is, or much of it seen in its own colour (coming out from a hand)
                     best = cand
         T, frac, rms, T0 = best[:4]
         if np.isfinite(rms) and not hidden:  # (how much of it is usually seen: not learnt while hidden)
@@ -620,6 +623,12 @@ class ClassicalSegmenter:
         vis_full[y0:y1, x0:x1] = vis
         model.last_mask = (T.copy(), vis_full, out.copy())
         return out, msg
+
+
+def _well_seen(cand, c: ClassicalConfig) -> bool:
+    """A judged pose (see ``_step_rigid``) whose score (points seen at its depth in its colour,
+    less the seen-through ones) is at least ``rigid_found_score`` of its visible model points."""
+    return c.rigid_support_colour > 0 and cand[4] >= c.rigid_found_score * max(cand[5], 1)
 
 
 def _model_colours(model: RigidModel, max_samples: int = 300) -> np.ndarray:
