@@ -225,3 +225,26 @@ def test_pose_support_needs_the_model_colour_where_only_colour_tells(toy_in_bin)
     depth_only = pose_support(shuffled, np.eye(4), pm, None)
     assert depth_only.matched >= 0.85 * depth_only.visible
     assert off.unlike >= 0.8 * depth_only.matched and off.matched <= 0.2 * depth_only.matched
+
+
+@pytest.fixture(scope="module")
+def toy_in_bin_s2(tmp_path_factory):
+    return _scene(tmp_path_factory, "toy_in_bin", 2, 100)
+
+
+def test_default_masks_reach_the_bar_on_the_hardest_demo(toy_in_bin_s2):
+    """toy_in_bin seed 2, the hardest of the 24 synthetic demos: the toy is 85-97 % hidden for
+    40 frames, held by fingers that touch it at its depth. ICP pulls only on pixels of the
+    model's colour while it is mostly hidden (the fingers used to drag it 3 cm off), so the
+    demo's mean mask IoU reaches the issue's 0.8 (0.79 before)."""
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(toy_in_bin_s2), open_demo(toy_in_bin_s2 / "demo")
+    prompts = [(n, Prompt(box=mask_box(truth.mask("demo", 0, n)))) for n in truth.object_names]
+    tracks = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
+                                        prompts, demo.K)
+    none = np.zeros(demo.image_size, bool)
+    per_object = [np.mean([iou(none if m is None else m, truth.mask("demo", i, t.name))
+                           for i, m in enumerate(t.masks)]) for t in tracks]
+    assert np.mean(per_object) >= 0.8, np.round(per_object, 3)

@@ -109,6 +109,8 @@ class ClassicalConfig:
     rigid_occluder_colour: bool = True  # pose: pixels coloured like what was in front of the model are left out
     rigid_grabcut: bool = True  # refine the rendered model's mask with GrabCut (edges, unseen faces)
     rigid_found_score: float = 0.5  # a found pose is also taken when its score is this x its visible points
+    rigid_icp_colour: float = 15.0  # ICP: a correspondence pulls only within this colour of the model's (0: any)
+    rigid_icp_colour_hidden_only: bool = True  # ... only while mostly hidden
     rigid_support_colour: float = 15.0  # pose choice: a point seen at its depth counts only within this colour (0: depth alone)
 
 
@@ -479,7 +481,7 @@ class ClassicalSegmenter:
                 D, _ = flow_motion(flow, model.front, pm_prev, pm, None)
                 if D is not None:
                     starts.append(D @ model.T)
-        lab_frame = to_lab(rgb) if c.rigid_support_colour > 0 else None
+        lab_frame = to_lab(rgb) if (c.rigid_support_colour > 0 or c.rigid_icp_colour > 0) else None
 
         def judged(T, frac, rms, T0):
             if not np.isfinite(rms):
@@ -490,13 +492,15 @@ class ClassicalSegmenter:
         # mostly hidden (what covered it last frame was at least half its mask): the rotation is held
         # (each start moves the model's centre as it says) and what is in front pulls less
         hidden = model.front is not None and model.front.sum() >= c.rigid_hidden_hold * max(int(prev.sum()), 1)
+        lab_icp = lab_frame if c.rigid_icp_colour > 0 and (hidden or not c.rigid_icp_colour_hidden_only) else None
         runs = [(T0, True) for T0 in starts]
         if hidden:  # ... and, as it may be turning (a towel wiped round), ICP free from the flow's start
             runs = [(_with_rotation(T0, model.T, model.X_mid), False) for T0 in starts] + runs[-1:]
         best = None
         for T0, free in runs:
             cand = judged(*icp(model, T0, pm, ex_pose, rotate=free,
-                               front_huber_m=c.rigid_hidden_front_huber_m if hidden else None), T0)
+                               front_huber_m=c.rigid_hidden_front_huber_m if hidden else None,
+                               lab=lab_icp, colour_max=c.rigid_icp_colour), T0)
             margin = 0.02 * max(cand[5], 1)  # of the visible model: within it, the smaller rms
             tie = cand[4] >= best[4] - margin and cand[2] < best[2] if best is not None else True
             if hidden and free and best is not None:

@@ -187,7 +187,7 @@ def _exp_se3(xi: np.ndarray) -> np.ndarray:
 def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | None,
         iters: int = 10, max_points: int = 1500, dist0_m: float = 0.03, dist1_m: float = 0.01,
         huber_m: float = 0.004, damping: float = 0.05, rotate: bool = True, front_huber_m: float | None = None,
-        seed: int = 0) -> tuple[np.ndarray, float, float]:
+        seed: int = 0, lab: np.ndarray | None = None, colour_max: float = 15.0) -> tuple[np.ndarray, float, float]:
     """Projective point-to-plane ICP of ``model`` from ``T0``; (T, inlier fraction, rms [m]).
 
     The correspondence distance shrinks from ``dist0_m`` to ``dist1_m``; ``damping`` (a fraction
@@ -195,13 +195,17 @@ def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | N
     ``T0`` so that directions the geometry does not constrain stay at the prior; ``rotate``
     False holds T0's rotation (a sliver of a mostly hidden object cannot fix a rotation);
     ``front_huber_m`` the Huber knee of residuals where the sensor sees something in front of the
-    model point (a finger on a held object pulls it towards the camera; what is behind does not lie)."""
+    model point (a finger on a held object pulls it towards the camera; what is behind does not lie).
+    With the frame's Lab image ``lab`` (and the model's colours), a correspondence whose pixel
+    (or one next to it) is not within ``colour_max`` of the point's colour does not pull (a
+    finger touching the object at its depth); the inlier fraction still counts it."""
     K = pm.K
     H, W = pm.shape
     rng = np.random.default_rng(seed)
     N = len(model.X)
     sel = rng.choice(N, max_points, replace=False) if N > max_points else np.arange(N)
     X, nX = model.X[sel], model.n[sel]
+    own = model.lab[sel] if (lab is not None and model.lab is not None) else None
     T = T0.copy()
     xi_acc = np.zeros(6)
     frac, rms = 0.0, 0.0
@@ -232,6 +236,10 @@ def icp(model: RigidModel, T0: np.ndarray, pm: PointMap, exclude: np.ndarray | N
         frac = ng / max(nvis, 1)
         if ng < 20:
             return T, frac, float("inf")
+        if own is not None:
+            same = _same_colour(lab, vi, ui, own[idx], colour_max)
+            if int((good & same).sum()) >= 20:
+                good &= same
         Pi, Q, nq = Pi[good], Q[good], nq[good]
         r = np.einsum("ij,ij->i", nq, Pi - Q)
         rms = float(np.sqrt(np.mean(r ** 2)))
@@ -302,20 +310,28 @@ def pose_support(model: RigidModel, T: np.ndarray, pm: PointMap, exclude: np.nda
     matched = ok & (np.abs(zs - z) <= tol_m)
     unlike = 0
     if lab is not None and model.lab is not None and matched.any():
-        wv = np.array([w_L, 1.0, 1.0], np.float32)
         k = np.nonzero(matched)[0]
-        own = model.lab[sel][vis][k] * wv
-        best = np.full(len(k), np.inf, np.float32)
-        for dy in range(-win, win + 1):
-            yy = np.clip(vi[k] + dy, 0, H - 1)
-            for dx in range(-win, win + 1):
-                xx = np.clip(ui[k] + dx, 0, W - 1)
-                best = np.minimum(best, ((lab[yy, xx] * wv - own) ** 2).sum(axis=1))
-        off = best > colour_max ** 2
+        off = ~_same_colour(lab, vi[k], ui[k], model.lab[sel][vis][k], colour_max, win, w_L)
         unlike = int(off.sum())
         matched[k[off]] = False
     return PoseSupport(int(vis.sum()), int(matched.sum()), int((ok & (zs < z - tol_m)).sum()),
                        int((ok & (zs > z + tol_m)).sum()), unlike)
+
+
+def _same_colour(lab: np.ndarray, v: np.ndarray, u: np.ndarray, own: np.ndarray, colour_max: float,
+                 win: int = 1, w_L: float = 1.0 / 3.0) -> np.ndarray:
+    """(M,) bool: a pixel within ``win`` of (v, u) is within ``colour_max`` of the Lab colour
+    ``own`` (M, 3) (the metric of :func:`colour_distance`)."""
+    H, W = lab.shape[:2]
+    wv = np.array([w_L, 1.0, 1.0], np.float32)
+    own = own * wv
+    best = np.full(len(v), np.inf, np.float32)
+    for dy in range(-win, win + 1):
+        yy = np.clip(v + dy, 0, H - 1)
+        for dx in range(-win, win + 1):
+            xx = np.clip(u + dx, 0, W - 1)
+            best = np.minimum(best, ((lab[yy, xx] * wv - own) ** 2).sum(axis=1))
+    return best <= colour_max ** 2
 
 
 def render(model: RigidModel, K: np.ndarray, roi, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
