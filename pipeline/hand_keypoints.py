@@ -19,4 +19,6 @@ BONES: tuple[tuple[int, int], ...] = (
     (0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11),
     (11, 12), (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20),
 )
+# the palm's outline: wrist, thumb CMC and the four finger MCPs
+PALM: tuple[int, ...] = (0, 1, 5, 9, 13, 17)
 WRIST, THUMB_TIP, INDEX_TIP = 0, 4, 8

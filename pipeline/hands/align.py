@@ -85,11 +85,10 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from .depth_points import masked_points
 from .flat_surface import flat_surface
-from .types import BONES, HandObservation
+from .types import BONES, PALM, HandObservation
 
 log = logging.getLogger(__name__)
 
-_PALM = (0, 1, 5, 9, 13, 17)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,7 +139,7 @@ def hand_surface(obs: HandObservation, config: AlignConfig) -> tuple[np.ndarray,
     # palm: a fan of triangles from the wrist over the MCPs, sampled inside
     w = kp[0]
     g = np.linspace(0.0, 1.0, 7)
-    for a, b in zip(_PALM[1:-1], _PALM[2:]):
+    for a, b in zip(PALM[1:-1], PALM[2:]):
         for u in g:
             for v in g:
                 if 0 < u + v <= 1.0:
@@ -532,7 +531,7 @@ def _full_hand_mask(obs: HandObservation, K: np.ndarray, shape, config: AlignCon
     f = 0.5 * (K[0, 0] + K[1, 1])
     z = float(np.median(obs.keypoints_3d[:, 2]))
     th = max(1, int(round(2 * config.finger_radius * f / max(z, 0.1))))
-    palm = np.round(uv[list(_PALM)]).astype(np.int32)
+    palm = np.round(uv[list(PALM)]).astype(np.int32)
     cv2.fillConvexPoly(m, cv2.convexHull(palm), 1)
     for a, b in BONES:
         pa, pb = np.round(uv[a]).astype(int), np.round(uv[b]).astype(int)

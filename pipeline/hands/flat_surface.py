@@ -39,9 +39,7 @@ import cv2
 import numpy as np
 
 from .depth_points import masked_points
-from .types import BONES
-
-_PALM = (0, 1, 5, 9, 13, 17)
+from .types import BONES, PALM
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +62,7 @@ def detection_mask(uv: np.ndarray, shape: tuple[int, int], bone_frac: float = 0.
     m = np.zeros(shape, np.uint8)
     size = max(float(np.ptp(uv[:, 0])), float(np.ptp(uv[:, 1])), 1.0)
     th = max(1, int(round(bone_frac * size)))
-    cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv[list(_PALM)]).astype(np.int32)), 1)
+    cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv[list(PALM)]).astype(np.int32)), 1)
     for a, b in BONES:
         pa, pb = np.round(uv[a]).astype(int), np.round(uv[b]).astype(int)
         cv2.line(m, (int(pa[0]), int(pa[1])), (int(pb[0]), int(pb[1])), 1, th)

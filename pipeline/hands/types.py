@@ -14,7 +14,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from ..errors import InputError
-from ..hand_keypoints import BONES, KEYPOINT_NAMES, NUM_KEYPOINTS  # noqa: F401 (re-exported)
+from ..hand_keypoints import BONES, KEYPOINT_NAMES, NUM_KEYPOINTS, PALM  # noqa: F401 (re-exported)
 
 Side = Literal["right", "left", ""]
 
