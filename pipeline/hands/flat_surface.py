@@ -23,8 +23,9 @@ and ring_on ≥ ``flat_min_ring_on`` (the plane goes on around it, at the same d
 flat on a table would be planar, but its top is 1.5 cm or more above the table, so the ring is
 off its plane.
 
-Measured (the figures behind the defaults): the 5 false hands and 11 already rejected ones of
-box_on_plate s0 (400 frames): on 1.0, ring_on 0.59 to 1.0; 712 true hands (oracle hands with
+Measured (the figures behind the defaults): the 5 false hands of box_on_plate s0 (400 frames)
+that alignment kept: on 1.0, ring_on 0.58 to 1.0 (its 11 other false hands are rejected before,
+seen at no depth along their ray); 712 true hands (oracle hands with
 HaMeR-like noise, 8 tasks x seeds 0 to 2, every third frame): none flagged, ring_on at most
 0.35; the two real frames' MediaPipe hands (1.85 m): ring_on 0.11 and 0.01.
 
