@@ -16,6 +16,22 @@ def _scene(tmp_path_factory, task: str, seed: int, frames: int):
     return out
 
 
+def _tracked_ious(scene, names=None):
+    """(truth, {object: per-frame IoU}) of the default tracker from first-frame boxes over the
+    whole demo of ``scene`` (``names``: the objects tracked together, default all)."""
+    from pipeline.demo_store import open_demo
+    from pipeline.synth.truth import load_truth
+
+    truth, demo = load_truth(scene), open_demo(scene / "demo")
+    names = list(names or truth.object_names)
+    prompts = [(n, Prompt(box=mask_box(truth.mask("demo", 0, n)))) for n in names]
+    tracks = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
+                                        prompts, demo.K)
+    none = np.zeros(demo.image_size, bool)
+    return truth, {t.name: np.array([iou(none if m is None else m, truth.mask("demo", i, t.name))
+                                     for i, m in enumerate(t.masks)]) for t in tracks}
+
+
 @pytest.fixture(scope="module")
 def move_box(tmp_path_factory):
     return _scene(tmp_path_factory, "move_box", 2, 50)
@@ -162,15 +178,11 @@ def test_default_masks_follow_a_toy_carried_under_the_hand_into_a_bin(toy_in_bin
     """A small toy, 75-87 % hidden by the hand that carries it and by the bin's wall while it is
     lowered in: followed through it (rotation held, the hand's colours and depth in front of it
     not taken for it), and whole again in the bin once the hand has gone."""
-    from pipeline.demo_store import open_demo
     from pipeline.synth.truth import load_truth
 
-    truth, demo = load_truth(toy_in_bin), open_demo(toy_in_bin / "demo")
-    toy = truth.object_names[0]
-    prompt = Prompt(box=mask_box(truth.mask("demo", 0, toy)))
-    (track,) = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
-                                          [(toy, prompt)], demo.K)
-    ious = np.array([iou(m, truth.mask("demo", i, toy)) for i, m in enumerate(track.masks)])
+    toy = load_truth(toy_in_bin).object_names[0]
+    truth, ious = _tracked_ious(toy_in_bin, [toy])
+    ious = ious[toy]
     hidden = truth.demo["occlusion"][:, 0] >= 0.7
     assert hidden.sum() >= 25  # the toy is mostly hidden for a good part of this demo
     assert ious.mean() >= 0.72, ious.round(2)
@@ -188,15 +200,11 @@ def test_default_masks_follow_a_towel_wiped_back_and_forth_under_the_hand(wipe_p
     between frames. Its depth agrees just as well with the flat plate beside it, so the pose is
     chosen by what is seen at the model's depth *in the model's colour*, and the optical flow
     must follow a 25 px motion (DIS 'fast' loses it: the towel was lost for 20-40 frames)."""
-    from pipeline.demo_store import open_demo
     from pipeline.synth.truth import load_truth
 
-    truth, demo = load_truth(wipe_plate), open_demo(wipe_plate / "demo")
-    towel = truth.object_names[0]
-    prompt = Prompt(box=mask_box(truth.mask("demo", 0, towel)))
-    (track,) = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
-                                          [(towel, prompt)], demo.K)
-    ious = np.array([iou(m, truth.mask("demo", i, towel)) for i, m in enumerate(track.masks)])
+    towel = load_truth(wipe_plate).object_names[0]
+    truth, ious = _tracked_ious(wipe_plate, [towel])
+    ious = ious[towel]
     hidden = truth.demo["occlusion"][:, 0] >= 0.4
     assert hidden.sum() >= 40
     assert ious.mean() >= 0.85, ious.round(2)
@@ -237,14 +245,6 @@ def test_default_masks_reach_the_bar_on_the_hardest_demo(toy_in_bin_s2):
     40 frames, held by fingers that touch it at its depth. ICP pulls only on pixels of the
     model's colour while it is mostly hidden (the fingers used to drag it 3 cm off), so the
     demo's mean mask IoU reaches the issue's 0.8 (0.79 before)."""
-    from pipeline.demo_store import open_demo
-    from pipeline.synth.truth import load_truth
-
-    truth, demo = load_truth(toy_in_bin_s2), open_demo(toy_in_bin_s2 / "demo")
-    prompts = [(n, Prompt(box=mask_box(truth.mask("demo", 0, n)))) for n in truth.object_names]
-    tracks = ClassicalSegmenter().track(((demo.rgb(i), demo.depth_m(i)) for i in range(demo.num_frames)),
-                                        prompts, demo.K)
-    none = np.zeros(demo.image_size, bool)
-    per_object = [np.mean([iou(none if m is None else m, truth.mask("demo", i, t.name))
-                           for i, m in enumerate(t.masks)]) for t in tracks]
+    _, ious = _tracked_ious(toy_in_bin_s2)
+    per_object = [v.mean() for v in ious.values()]
     assert np.mean(per_object) >= 0.8, np.round(per_object, 3)
